@@ -1,0 +1,165 @@
+"""One interface per device kind, shared by the real drivers, the simulated rig and replay.
+
+Every read blocks for at most `timeout_s` and raises `DeviceTimeout` when nothing arrived, or `DeviceDisconnected`
+when the device went away (unplugged, port closed, simulation stopped, replay finished). Every sample carries two
+stamps on the process clock (`adaptac_collect.clock`): `host_time_ns`, when the host received it, and
+`device_time_ns`, the device's own stamp mapped onto the process clock (equal to the host stamp where a device has
+no clock of its own).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
+
+
+class DeviceError(RuntimeError):
+    """A device failed; the message names the device and what to do."""
+
+
+class DeviceDisconnected(DeviceError):
+    """The device is gone (unplugged, closed, end of replay). No further samples will come."""
+
+
+class DeviceTimeout(DeviceError):
+    """No sample arrived within the timeout; the device may still recover."""
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion_model: str = "plumb_bob"
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    depth_scale_m: float = 0.001  # metres per depth unit (depth images are uint16 millimetres)
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class RGBDFrame:
+    color: np.ndarray  # (H, W, 3) uint8, RGB
+    depth: np.ndarray | None  # (H, W) uint16, units of intrinsics.depth_scale_m; None for colour-only cameras
+    host_time_ns: int
+    device_time_ns: int
+    frame_index: int
+
+
+@dataclass
+class TactileFrame:
+    forces: np.ndarray  # (8, 15, 3) float32 newtons in each pad's frame (see tactile_layout)
+    valid: np.ndarray  # (8,) bool: pad delivered a fresh, well-formed reading
+    host_time_ns: int
+    device_time_ns: int
+
+    def __post_init__(self):
+        if self.forces.shape != (NUM_PADS, TAXELS_PER_PAD, FORCE_AXES):
+            raise ValueError(f"tactile forces must have shape (8, 15, 3), got {self.forces.shape}")
+
+
+@dataclass
+class HandState:
+    position: np.ndarray  # (16,) rad, joint-name order "0".."15" of the hand model
+    velocity: np.ndarray  # (16,) rad/s
+    effort: np.ndarray  # (16,) motor current (A) on the real hand, joint torque (N m) in sim
+    host_time_ns: int
+    device_time_ns: int
+
+
+@dataclass
+class ArmState:
+    tcp_pose: np.ndarray  # (7,) x, y, z (m), qw, qx, qy, qz in the robot base frame
+    joint_positions: np.ndarray  # (n,) rad
+    external_wrench: np.ndarray  # (6,) fx, fy, fz (N), tx, ty, tz (N m) in the base frame
+    host_time_ns: int
+    device_time_ns: int
+
+
+@dataclass
+class OperatorHandFrame:
+    """One tracker output: the operator's hand in the MANO wrist frame plus its pose in the camera frame."""
+
+    keypoints_3d: np.ndarray  # (21, 3) metres, MANO wrist frame (MediaPipe landmark order)
+    keypoints_2d: np.ndarray  # (21, 2) pixels in the tracking image
+    handedness: str  # "right" | "left" | "" when not tracked
+    score: float
+    wrist_pose_camera: np.ndarray  # (4, 4) wrist frame in the camera frame
+    tracked: bool
+    host_time_ns: int
+    device_time_ns: int
+    image: np.ndarray | None = field(default=None, repr=False)  # the frame it was tracked on, if kept
+
+
+class Device(abc.ABC):
+    """Lifecycle shared by all devices: `start()`, reads, `close()`; usable as a context manager."""
+
+    name: str = "device"
+
+    def start(self) -> None:  # noqa: B027 - optional hook
+        """Open the device. Idempotent."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the device. Idempotent; never raises for an already-disconnected device."""
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class Camera(Device):
+    @property
+    @abc.abstractmethod
+    def intrinsics(self) -> CameraIntrinsics: ...
+
+    @property
+    def extrinsics_base_from_camera(self) -> np.ndarray:
+        """(4, 4) camera pose in the robot base frame (calibration); identity when unknown."""
+        return np.eye(4)
+
+    @abc.abstractmethod
+    def read(self, timeout_s: float) -> RGBDFrame: ...
+
+
+class TactileSensor(Device):
+    @abc.abstractmethod
+    def read(self, timeout_s: float) -> TactileFrame: ...
+
+
+class Hand(Device):
+    @property
+    @abc.abstractmethod
+    def joint_names(self) -> tuple[str, ...]: ...
+
+    @abc.abstractmethod
+    def read_state(self, timeout_s: float) -> HandState: ...
+
+    @abc.abstractmethod
+    def command(self, joint_positions: np.ndarray) -> None:
+        """Send a (16,) joint position target (rad); implementations clamp to the joint limits."""
+
+
+class Arm(Device):
+    @abc.abstractmethod
+    def read_state(self, timeout_s: float) -> ArmState: ...
+
+    @abc.abstractmethod
+    def command_tcp(self, tcp_pose: np.ndarray) -> None:
+        """Send a (7,) TCP target (x, y, z, qw, qx, qy, qz) in the base frame; implementations apply safety limits."""
+
+
+class OperatorHandSource(Device):
+    @abc.abstractmethod
+    def read(self, timeout_s: float) -> OperatorHandFrame: ...

@@ -1,0 +1,420 @@
+"""The recorder: every device on its own loop, encoding and disk off those loops, every drop counted.
+
+    device loop (one thread per device) --> bounded queue --> writer thread (protobuf + MCAP chunk compression)
+    camera loop --> bounded frame queue --> encoder thread (JPEG, depth) --> same writer queue
+    control loop (scripted operator / teleop / policy) --> commands to devices, and /hand/command, /arm/command, /action
+
+A device loop never blocks on a queue: when one is full the sample is dropped and counted. Timestamps are taken by the
+devices on receipt (process clock), so queueing delay never shows up as skew. `/recorder/stats` is written every
+`stats_interval_s`. `stop()` drains every queue and closes the file; on a fatal writer error the `.recording` file is
+kept for `repair`.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from adaptac_collect import clock, codec, schema
+from adaptac_collect.controllers import Command, Controller
+from adaptac_collect.devices.base import (
+    Arm,
+    Camera,
+    DeviceDisconnected,
+    DeviceTimeout,
+    Hand,
+    OperatorHandSource,
+    TactileSensor,
+)
+from adaptac_collect.episode_writer import EpisodeWriter, WriterConfig
+
+_STOP = object()
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    writer_queue_capacity: int = 2048  # messages waiting for the writer thread
+    frame_queue_capacity: int = 8  # raw camera frames waiting for encoding, per camera
+    read_timeout_s: float = 0.5
+    stats_interval_s: float = 1.0
+    jpeg_quality: int = codec.DEFAULT_JPEG_QUALITY
+    control_rate_hz: float = 30.0
+    writer: WriterConfig = field(default_factory=WriterConfig)
+
+
+@dataclass
+class RigDevices:
+    """The devices one recording uses; any may be absent."""
+
+    cameras: dict[str, Camera] = field(default_factory=dict)
+    tactile: TactileSensor | None = None
+    hand: Hand | None = None
+    arm: Arm | None = None
+    operator: OperatorHandSource | None = None
+    operator_camera: str = ""
+
+    def all(self) -> list:
+        return [*self.cameras.values(), *(d for d in (self.tactile, self.hand, self.arm, self.operator) if d)]
+
+
+@dataclass
+class StreamCounters:
+    topic: str
+    received: int = 0
+    written: int = 0
+    dropped: int = 0
+    timeouts: int = 0
+    nan_samples: int = 0
+    disconnected: bool = False
+    max_queue_depth: int = 0
+    device: object = None
+    window_start_ns: int = 0
+    window_count: int = 0
+    rate_hz: float = 0.0
+
+    def device_dropped(self) -> int:
+        return int(getattr(self.device, "dropped", 0) or 0)
+
+
+class Recorder:
+    def __init__(
+        self,
+        episode_path: str | Path,
+        info: schema.EpisodeInfo,
+        devices: RigDevices,
+        controller: Controller | None = None,
+        config: RecorderConfig = RecorderConfig(),
+        calibration: dict | None = None,
+        robot: dict[str, str] | None = None,
+        hand_model_urdf: str | None = None,
+        static_transforms: list[tuple[str, str, np.ndarray]] | None = None,
+    ):
+        self.config = config
+        self.devices = devices
+        self.controller = controller
+        self._writer = EpisodeWriter(episode_path, info, calibration, robot, hand_model_urdf, config.writer)
+        self._writer_queue: queue.Queue = queue.Queue(maxsize=config.writer_queue_capacity)
+        self._frame_queues = {name: queue.Queue(maxsize=config.frame_queue_capacity) for name in devices.cameras}
+        self._stop = threading.Event()
+        self._producers: list[threading.Thread] = []
+        self._encoders: list[threading.Thread] = []
+        self._writer_thread: threading.Thread | None = None
+        self._streams: dict[str, StreamCounters] = {}
+        self._lock = threading.Lock()
+        self._static_transforms = static_transforms or []
+        self._started_ns = 0
+        self._cpu_start = 0.0
+        self.error: BaseException | None = None
+        self.episode_path: Path | None = None
+        self._last_stats_message = None
+
+    # ---- bookkeeping -------------------------------------------------------------------------------------------
+    def _counters(self, topic: str, device=None) -> StreamCounters:
+        with self._lock:
+            counters = self._streams.get(topic)
+            if counters is None:
+                counters = self._streams[topic] = StreamCounters(topic, device=device)
+            return counters
+
+    def _enqueue(self, topic: str, message, log_ns: int, publish_ns: int, counters: StreamCounters) -> None:
+        try:
+            self._writer_queue.put_nowait((topic, message, log_ns, publish_ns, counters))
+        except queue.Full:
+            counters.dropped += 1
+
+    # ---- device loops ------------------------------------------------------------------------------------------
+    def _device_loop(self, device, read: Callable, topic: str, to_messages: Callable) -> None:
+        counters = self._counters(topic, device)
+        while not self._stop.is_set():
+            try:
+                sample = read(self.config.read_timeout_s)
+            except DeviceTimeout:
+                counters.timeouts += 1
+                continue
+            except DeviceDisconnected:
+                counters.disconnected = True
+                return
+            counters.received += 1
+            for out_topic, message in to_messages(sample, counters):
+                self._enqueue(out_topic, message, sample.host_time_ns, sample.device_time_ns, counters)
+
+    def _camera_loop(self, name: str, camera: Camera) -> None:
+        counters = self._counters(schema.camera_color_topic(name), camera)
+        frames = self._frame_queues[name]
+        while not self._stop.is_set():
+            try:
+                frame = camera.read(self.config.read_timeout_s)
+            except DeviceTimeout:
+                counters.timeouts += 1
+                continue
+            except DeviceDisconnected:
+                counters.disconnected = True
+                self._counters(schema.camera_depth_topic(name)).disconnected = True
+                break
+            counters.received += 1
+            try:
+                frames.put_nowait(frame)
+            except queue.Full:
+                counters.dropped += 1
+            counters.max_queue_depth = max(counters.max_queue_depth, frames.qsize())
+        frames.put(_STOP)
+
+    def _encoder_loop(self, name: str) -> None:
+        frames = self._frame_queues[name]
+        color_topic, depth_topic = schema.camera_color_topic(name), schema.camera_depth_topic(name)
+        color_counters = self._counters(color_topic)
+        depth_counters = self._counters(depth_topic, self.devices.cameras[name])
+        frame_id = schema.camera_frame(name)
+        while True:
+            frame = frames.get()
+            if frame is _STOP:
+                return
+            color = codec.encode_color(frame.color, frame.host_time_ns, frame_id, self.config.jpeg_quality)
+            self._enqueue(color_topic, color, frame.host_time_ns, frame.device_time_ns, color_counters)
+            if frame.depth is not None:
+                depth_counters.received += 1
+                depth = codec.encode_depth(frame.depth, frame.host_time_ns, frame_id)
+                self._enqueue(depth_topic, depth, frame.host_time_ns, frame.device_time_ns, depth_counters)
+
+    def _control_loop(self) -> None:
+        period = 1.0 / self.config.control_rate_hz
+        hand_names = self.devices.hand.joint_names if self.devices.hand is not None else ()
+        counters = {t: self._counters(t) for t in (schema.TOPIC_HAND_COMMAND, schema.TOPIC_ARM_COMMAND,
+                                                   schema.TOPIC_ACTION)}
+        next_tick = time.monotonic()
+        while not self._stop.is_set():
+            now = clock.now_ns()
+            command: Command | None = self.controller.step(now)
+            if command is not None:
+                self._send(command, now, hand_names, counters)
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_tick = time.monotonic()  # fell behind: don't try to catch up with a burst
+
+    def _send(self, command: Command, now: int, hand_names, counters) -> None:
+        if command.hand_q is not None and self.devices.hand is not None:
+            self.devices.hand.command(command.hand_q)
+            counters[schema.TOPIC_HAND_COMMAND].received += 1
+            self._enqueue(schema.TOPIC_HAND_COMMAND, codec.joint_message(hand_names, now, command.hand_q), now, now,
+                          counters[schema.TOPIC_HAND_COMMAND])
+        if command.tcp_target is not None and self.devices.arm is not None:
+            self.devices.arm.command_tcp(command.tcp_target)
+            counters[schema.TOPIC_ARM_COMMAND].received += 1
+            self._enqueue(schema.TOPIC_ARM_COMMAND, codec.arm_command_message(command.tcp_target, now), now, now,
+                          counters[schema.TOPIC_ARM_COMMAND])
+        if command.tcp_target is not None and command.hand_q is not None:
+            counters[schema.TOPIC_ACTION].received += 1
+            action = codec.action_message(codec.action_vector(command.tcp_target, command.hand_q), now, command.source)
+            self._enqueue(schema.TOPIC_ACTION, action, now, now, counters[schema.TOPIC_ACTION])
+        for topic, message in command.extra_messages:
+            self._enqueue(topic, message, now, now, self._counters(topic))
+
+    # ---- message builders for device samples -------------------------------------------------------------------
+    @staticmethod
+    def _tactile_messages(sample, counters):
+        if not np.isfinite(sample.forces).all():
+            counters.nan_samples += 1
+            # Keep the values as recorded; the pads with NaN are marked invalid for every consumer.
+            sample.valid = sample.valid & np.isfinite(sample.forces).all(axis=(1, 2))
+        return [(schema.TOPIC_TACTILE, codec.tactile_message(sample))]
+
+    def _hand_messages(self, sample, counters):
+        if not np.isfinite(sample.position).all():
+            counters.nan_samples += 1
+        return [(schema.TOPIC_HAND_STATE, codec.hand_state_message(sample, self.devices.hand.joint_names))]
+
+    @staticmethod
+    def _arm_messages(sample, counters):
+        if not np.isfinite(sample.tcp_pose).all():
+            counters.nan_samples += 1
+            return [(schema.TOPIC_ARM_STATE, codec.arm_state_message(sample))]
+        tcp = codec.transforms_message(
+            [(schema.FRAME_BASE, schema.FRAME_TCP, codec.pose7_to_matrix(sample.tcp_pose))], sample.host_time_ns
+        )
+        return [(schema.TOPIC_ARM_STATE, codec.arm_state_message(sample)), (schema.TOPIC_TF, tcp)]
+
+    def _operator_messages(self, sample, counters):
+        return [(schema.TOPIC_OPERATOR_HAND, codec.operator_hand_message(sample, self.devices.operator_camera))]
+
+    # ---- writer ------------------------------------------------------------------------------------------------
+    def _write_static(self, now: int) -> None:
+        for name, camera in self.devices.cameras.items():
+            self._writer.write(schema.camera_calibration_topic(name),
+                               codec.calibration_message(camera.intrinsics, now, schema.camera_frame(name)), now, now)
+        if self._static_transforms:
+            self._writer.write(schema.TOPIC_TF, codec.transforms_message(self._static_transforms, now), now, now)
+
+    def _stats_message(self, now: int):
+        message = schema.RecorderStatsMsg(
+            elapsed_s=(now - self._started_ns) / 1e9,
+            bytes_written=self._writer.bytes_written,
+            process_cpu_s=time.process_time() - self._cpu_start,
+        )
+        schema.stamp(message, now)
+        depth = self._writer_queue.qsize()
+        with self._lock:
+            streams = list(self._streams.values())
+        for c in streams:
+            span = (now - c.window_start_ns) / 1e9 if c.window_start_ns else 0
+            if span > 0:
+                c.rate_hz = c.window_count / span
+            c.window_start_ns, c.window_count = now, 0
+            message.streams.add(
+                topic=c.topic, received=c.received, written=c.written, dropped=c.dropped,
+                device_dropped=c.device_dropped(), rate_hz=c.rate_hz, queue_depth=depth,
+                max_queue_depth=c.max_queue_depth, timeouts=c.timeouts, nan_samples=c.nan_samples,
+                disconnected=c.disconnected,
+            )
+        return message
+
+    def _writer_loop(self) -> None:
+        try:
+            now = clock.now_ns()
+            self._write_static(now)
+            next_stats = now + int(self.config.stats_interval_s * 1e9)
+            while True:
+                try:
+                    item = self._writer_queue.get(timeout=0.1)
+                except queue.Empty:
+                    item = None
+                now = clock.now_ns()
+                if now >= next_stats:
+                    self._write_stats(now)
+                    if self._static_transforms:
+                        self._writer.write(schema.TOPIC_TF, codec.transforms_message(self._static_transforms, now),
+                                           now, now)
+                    next_stats = now + int(self.config.stats_interval_s * 1e9)
+                if item is None:
+                    continue
+                if item is _STOP:
+                    break
+                topic, message, log_ns, publish_ns, counters = item
+                self._writer.write(topic, message, log_ns, publish_ns)
+                if topic == counters.topic:
+                    counters.written += 1
+                    counters.window_count += 1
+                else:
+                    extra = self._counters(topic)
+                    extra.written += 1
+                    extra.window_count += 1
+                counters.max_queue_depth = max(counters.max_queue_depth, self._writer_queue.qsize())
+            self._write_stats(clock.now_ns())
+        except BaseException as exc:  # disk full, permission, ...: keep what is on disk, stop everything
+            self.error = exc
+            self._stop.set()
+            self._writer.abort()
+
+    def _write_stats(self, now: int) -> None:
+        message = self._stats_message(now)
+        self._last_stats_message = message
+        self._writer.write(schema.TOPIC_RECORDER_STATS, message, now, now)
+
+    # ---- lifecycle ---------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._started_ns = clock.now_ns()
+        self._cpu_start = time.process_time()
+        d = self.devices
+        for device in d.all():
+            device.start()
+        self._writer_thread = threading.Thread(target=self._writer_loop, name="recorder-writer", daemon=True)
+        self._writer_thread.start()
+        for name, camera in d.cameras.items():
+            self._counters(schema.camera_depth_topic(name), camera)
+            self._spawn(self._producers, f"camera-{name}", self._camera_loop, name, camera)
+            self._spawn(self._encoders, f"encoder-{name}", self._encoder_loop, name)
+        if d.tactile is not None:
+            self._spawn(self._producers, "tactile", self._device_loop, d.tactile, d.tactile.read,
+                        schema.TOPIC_TACTILE, self._tactile_messages)
+        if d.hand is not None:
+            self._spawn(self._producers, "hand", self._device_loop, d.hand, d.hand.read_state,
+                        schema.TOPIC_HAND_STATE, self._hand_messages)
+        if d.arm is not None:
+            self._spawn(self._producers, "arm", self._device_loop, d.arm, d.arm.read_state,
+                        schema.TOPIC_ARM_STATE, self._arm_messages)
+        if d.operator is not None:
+            self._spawn(self._producers, "operator", self._device_loop, d.operator, d.operator.read,
+                        schema.TOPIC_OPERATOR_HAND, self._operator_messages)
+        if self.controller is not None:
+            self.controller.reset()
+            self._spawn(self._producers, "control", self._control_loop)
+
+    @staticmethod
+    def _spawn(group: list, name: str, target, *args) -> None:
+        thread = threading.Thread(target=target, args=args, name=name, daemon=True)
+        thread.start()
+        group.append(thread)
+
+    def run(self, duration_s: float, progress: Callable[[Recorder], None] | None = None,
+            stop_event: threading.Event | None = None, progress_interval_s: float = 1.0) -> Path:
+        """Record for `duration_s` (inf: until stop_event), calling `progress` about every second."""
+        self.start()
+        deadline = time.monotonic() + duration_s if math.isfinite(duration_s) else math.inf
+        try:
+            while time.monotonic() < deadline and not self._stop.is_set():
+                if stop_event is not None and stop_event.is_set():
+                    break
+                if self._all_disconnected():
+                    break
+                time.sleep(min(progress_interval_s, max(0.0, deadline - time.monotonic())))
+                if progress is not None:
+                    progress(self)
+        finally:
+            path = self.stop()
+        return path
+
+    def _all_disconnected(self) -> bool:
+        """Every device loop has ended (each one ends only on DeviceDisconnected or stop)."""
+        device_loops = [t for t in self._producers if t.name != "control"]
+        return bool(device_loops) and not any(t.is_alive() for t in device_loops)
+
+    def stop(self) -> Path:
+        """Stop the loops, drain the queues, close the episode. Raises the writer's error, if it had one."""
+        self._stop.set()
+        for thread in self._producers:
+            thread.join()
+        for thread in self._encoders:
+            thread.join()
+        for device in self.devices.all():
+            try:
+                device.close()
+            except Exception:  # noqa: BLE001 - closing must never lose the recording
+                pass
+        if self._writer_thread is not None:
+            self._writer_queue.put(_STOP)
+            self._writer_thread.join()
+        if self.error is not None:
+            raise RuntimeError(
+                f"recording stopped: {self.error}; what was recorded is kept in {self._writer.recording_path} "
+                f"(run `adaptac-collect repair {self._writer.recording_path}`)"
+            ) from self.error
+        self.episode_path = self._writer.close(end_record=self._end_record())
+        return self.episode_path
+
+    def _end_record(self) -> dict[str, str]:
+        with self._lock:
+            streams = list(self._streams.values())
+        return {
+            "end_time_ns": str(clock.now_ns()),
+            "duration_s": f"{(clock.now_ns() - self._started_ns) / 1e9:.3f}",
+            "total_dropped": str(sum(c.dropped + c.device_dropped() for c in streams)),
+            "disconnected": ",".join(c.topic for c in streams if c.disconnected),
+        }
+
+    # ---- live view for progress --------------------------------------------------------------------------------
+    def snapshot(self) -> dict[str, StreamCounters]:
+        with self._lock:
+            return dict(self._streams)
+
+    @property
+    def elapsed_s(self) -> float:
+        return (clock.now_ns() - self._started_ns) / 1e9 if self._started_ns else 0.0
