@@ -44,7 +44,11 @@ def _progress_printer(quiet: bool):
             short = topic.rsplit("/", 2)[-2] + "/" + topic.rsplit("/", 1)[-1] if topic.count("/") > 1 else topic[1:]
             drops = c.dropped + c.device_dropped()
             parts.append(f"{short} {c.written}" + (f" (-{drops})" if drops else ""))
-        print(f"\r[{recorder.elapsed_s:6.1f} s] " + "  ".join(parts), end="", flush=True)
+        line = f"[{recorder.elapsed_s:6.1f} s] " + "  ".join(parts)
+        if sys.stdout.isatty():
+            print("\r" + line, end="", flush=True)  # one live line on a terminal
+        else:
+            print(line, flush=True)  # one line per update in logs
 
     return show
 
@@ -91,7 +95,7 @@ def cmd_record(args) -> int:
         return _fail(str(exc))
     finally:
         rig.close()
-    if not args.quiet:
+    if not args.quiet and sys.stdout.isatty():
         print()
     with Episode(episode_path) as episode:
         print(format_summary(summarize(episode)))

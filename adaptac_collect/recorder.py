@@ -13,6 +13,7 @@ kept for `repair`.
 from __future__ import annotations
 
 import math
+import os
 import queue
 import threading
 import time
@@ -38,6 +39,16 @@ from adaptac_collect.episode_writer import EpisodeWriter, WriterConfig
 _STOP = object()
 
 
+def _lower_thread_priority(niceness: int) -> None:
+    """Make the calling thread yield the CPU to the device loops (Linux: per-thread nice); no-op elsewhere."""
+    if niceness <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+    except OSError:
+        pass
+
+
 @dataclass(frozen=True)
 class RecorderConfig:
     writer_queue_capacity: int = 2048  # messages waiting for the writer thread
@@ -46,6 +57,9 @@ class RecorderConfig:
     stats_interval_s: float = 1.0
     jpeg_quality: int = codec.DEFAULT_JPEG_QUALITY
     control_rate_hz: float = 30.0
+    # Encoders and the writer run at this niceness so that on a busy 2-core machine the OS wakes the device loops
+    # first: they stamp samples on receipt, so their wake-up latency is the recorded skew.
+    background_niceness: int = 10
     writer: WriterConfig = field(default_factory=WriterConfig)
 
 
@@ -172,6 +186,7 @@ class Recorder:
         color_counters = self._counters(color_topic)
         depth_counters = self._counters(depth_topic, self.devices.cameras[name])
         frame_id = schema.camera_frame(name)
+        _lower_thread_priority(self.config.background_niceness)
         while True:
             frame = frames.get()
             if frame is _STOP:
@@ -278,6 +293,7 @@ class Recorder:
         return message
 
     def _writer_loop(self) -> None:
+        _lower_thread_priority(self.config.background_niceness)
         try:
             now = clock.now_ns()
             self._write_static(now)
