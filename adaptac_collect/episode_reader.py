@@ -188,7 +188,9 @@ class Episode:
         return self.metadata.get(schema.METADATA_EPISODE_END)
 
     def topics(self) -> dict[str, TopicInfo]:
-        """Topic -> counts and time span, from the summary (no message is read)."""
+        """Topic -> counts and time span, from the summary (no message is read). Counts are exact; first/last times
+        (and so rates) are those of the chunks holding the topic, exact to within one chunk's span. Exact times:
+        `topic_times()` or `episode_summary.summarize()`."""
         counts = self._summary.statistics.channel_message_counts if self._summary.statistics else {}
         spans: dict[int, list[int]] = {}
         for index in self._summary.chunk_indexes:

@@ -47,9 +47,13 @@ def summarize(episode: Episode, alignment_rate_hz: float = SUMMARY_ALIGNMENT_RAT
     topics = episode.topics()
     summary = EpisodeSummary(str(episode.path), episode.info, episode.duration_s, complete=episode.end_record is not None)
     skews: dict[str, list[int]] = {t: [] for t in topics}
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
     last_stats = None
     for sample in episode.messages(decode=False):
         skews[sample.topic].append(sample.log_time_ns - sample.publish_time_ns)
+        first.setdefault(sample.topic, sample.log_time_ns)
+        last[sample.topic] = sample.log_time_ns
         if sample.topic == schema.TOPIC_RECORDER_STATS:
             last_stats = sample
     drops: dict[str, int] = {}
@@ -62,16 +66,20 @@ def summarize(episode: Episode, alignment_rate_hz: float = SUMMARY_ALIGNMENT_RAT
     sensor_topics = [t for t in topics if t.startswith(_SENSOR_PREFIXES) and not t.endswith("/calibration")]
     align_max: dict[str, int] = dict.fromkeys(sensor_topics, 0)
     if sensor_topics:
-        for sample in episode.aligned(alignment_rate_hz, sensor_topics, mode="nearest"):
+        # Align where every sensor stream has begun: before that a sample has nothing to be skewed against.
+        common_start = max(first.get(t, episode.start_ns) for t in sensor_topics)
+        for sample in episode.aligned(alignment_rate_hz, sensor_topics, mode="nearest", start_ns=common_start):
             for topic, skew in sample.skew_ns.items():
                 align_max[topic] = max(align_max[topic], abs(skew))
     for topic, info in topics.items():
         values = np.abs(np.array(skews[topic] or [0]))
+        count = len(skews[topic])
+        span_s = (last.get(topic, 0) - first.get(topic, 0)) / 1e9
         summary.topics[topic] = TopicSummary(
             topic=topic,
             schema_name=info.schema_name,
-            count=info.count,
-            rate_hz=info.rate_hz,
+            count=count,
+            rate_hz=(count - 1) / span_s if count > 1 and span_s > 0 else 0.0,
             dropped=drops.get(topic, 0),
             stamp_skew_max_ms=float(values.max()) / 1e6,
             align_skew_max_ms=align_max.get(topic, 0) / 1e6,

@@ -1,0 +1,179 @@
+"""Configuration of the simulated rig: every constant of the scene, the controllers and the sensor rates, in one place.
+
+Frames: the world frame is the robot base frame; its origin sits on the table top (z = 0 is the table surface), +x
+points away from the robot over the table. The TCP is the LEAP hand's `base` link (its mounting flange).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from retarget.hand_model import JOINT_EFFORT_NM, SIDES
+
+OBJECT_SHAPES = ("box", "cylinder", "sphere")
+# Palm down, fingers along +x: the hand base's x (palm normal) maps to world -z, its z (fingers) to world +x.
+PALM_DOWN_QUAT = (0.7071067811865476, 0.0, 0.7071067811865476, 0.0)
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """A free rigid object on the table. `size` uses MuJoCo half-sizes: box (hx, hy, hz), cylinder (radius,
+    half-height), sphere (radius,). `position` is the initial centre in the base frame (m)."""
+
+    name: str
+    shape: str
+    size: tuple[float, ...]
+    position: tuple[float, float, float]
+    mass: float = 0.1
+    rgba: tuple[float, float, float, float] = (0.8, 0.2, 0.2, 1.0)
+    friction: float = 1.0
+
+    def __post_init__(self):
+        expected = {"box": 3, "cylinder": 2, "sphere": 1}
+        if self.shape not in expected:
+            raise ValueError(f"object {self.name!r}: shape must be one of {OBJECT_SHAPES}, got {self.shape!r}")
+        if len(self.size) != expected[self.shape] or min(self.size) <= 0:
+            raise ValueError(f"object {self.name!r}: a {self.shape} needs {expected[self.shape]} positive half-size(s), "
+                             f"got {self.size}")
+        if self.mass <= 0:
+            raise ValueError(f"object {self.name!r}: mass must be positive, got {self.mass}")
+
+    @property
+    def half_height(self) -> float:
+        return self.size[2] if self.shape == "box" else self.size[1] if self.shape == "cylinder" else self.size[0]
+
+
+# The cylinder comes first: it is what the scripted operator picks by default (tall enough for a top-down grasp
+# that keeps the under-palm thumb off the table).
+DEFAULT_OBJECTS = (
+    ObjectSpec("cylinder", "cylinder", (0.025, 0.04), (0.50, 0.00, 0.04), mass=0.1, rgba=(0.2, 0.4, 0.85, 1.0)),
+    ObjectSpec("cube", "box", (0.025, 0.025, 0.025), (0.48, 0.20, 0.025), mass=0.08, rgba=(0.85, 0.2, 0.2, 1.0)),
+    ObjectSpec("ball", "sphere", (0.03,), (0.45, -0.20, 0.03), mass=0.06, rgba=(0.2, 0.75, 0.3, 1.0)),
+)
+
+
+@dataclass(frozen=True)
+class SimArmConfig:
+    """The 6-DoF end effector standing in for the Flexiv arm: three slides (position servos with gravity
+    feed-forward) and a ball wrist (rotational impedance), with the Flexiv NRT-style safety limits."""
+
+    home_tcp_pose: tuple[float, ...] = (0.35, 0.0, 0.30) + PALM_DOWN_QUAT
+    workspace_min: tuple[float, float, float] = (0.10, -0.50, 0.0)
+    workspace_max: tuple[float, float, float] = (0.85, 0.50, 0.70)
+    max_linear_speed_mps: float = 0.5
+    max_angular_speed_radps: float = 1.0
+    translational_stiffness_npm: float = 3000.0
+    translational_damping_ratio: float = 1.0
+    rotational_stiffness_nmprad: float = 60.0
+    rotational_damping_nmsprad: float = 2.0
+    carriage_mass_kg: float = 0.5
+    wrist_mass_kg: float = 0.1
+    wrist_armature_kgm2: float = 0.005
+
+
+@dataclass(frozen=True)
+class SimHandConfig:
+    """Position servos on the 16 LEAP joints (the real hand runs current-limited position control)."""
+
+    stiffness_nmprad: float = 4.0
+    damping_ratio: float = 1.0
+    max_torque_nm: float = JOINT_EFFORT_NM
+    joint_damping_nmsprad: float = 0.05
+    joint_armature_kgm2: float = 0.002
+    home_joint_positions: tuple[float, ...] = (0.0,) * 16
+
+
+@dataclass(frozen=True)
+class SimRigConfig:
+    hand_side: str = "right"
+    physics_hz: float = 500.0
+    camera_hz: float = 30.0
+    tactile_hz: float = 100.0
+    state_hz: float = 100.0  # hand and arm state
+    image_width: int = 640
+    image_height: int = 480
+    camera_name: str = "main"
+    camera_position: tuple[float, float, float] = (0.95, -0.40, 0.70)
+    camera_look_at: tuple[float, float, float] = (0.45, 0.0, 0.08)
+    camera_fovy_deg: float = 50.0
+    camera_enabled: bool = True  # False: physics, tactile and state only (no rendering)
+    depth_near_m: float = 0.05
+    depth_far_m: float = 4.0  # depth beyond this reads 0 (no return)
+    render_shadows: bool = False  # shadows double the colour pass on a software renderer
+    objects: tuple[ObjectSpec, ...] = DEFAULT_OBJECTS
+    object_position_jitter_m: float = 0.0  # uniform xy jitter of the initial object positions, drawn from `seed`
+    realtime: bool = True  # threaded mode: pace physics to the wall clock (False: as fast as the CPU allows)
+    seed: int = 0
+    taxel_sigma_m: float = 0.003  # Gaussian spread of a contact over the taxels
+    contact_friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
+    table_half_size: tuple[float, float, float] = (0.45, 0.65, 0.025)
+    table_centre_xy: tuple[float, float] = (0.45, 0.0)
+    camera_buffer_frames: int = 8
+    sensor_buffer_samples: int = 256
+    arm: SimArmConfig = field(default_factory=SimArmConfig)
+    hand: SimHandConfig = field(default_factory=SimHandConfig)
+
+    def __post_init__(self):
+        if self.hand_side not in SIDES:
+            raise ValueError(f"hand_side must be 'right' or 'left', got {self.hand_side!r}")
+        for name in ("physics_hz", "camera_hz", "tactile_hz", "state_hz"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.physics_hz < 500:
+            raise ValueError(f"physics_hz must be at least 500 for stable contacts, got {self.physics_hz}")
+        for name in ("camera_hz", "tactile_hz", "state_hz"):
+            if getattr(self, name) > self.physics_hz:
+                raise ValueError(f"{name} ({getattr(self, name)}) cannot exceed physics_hz ({self.physics_hz})")
+        if self.image_width <= 0 or self.image_height <= 0:
+            raise ValueError(f"image size must be positive, got {self.image_width}x{self.image_height}")
+        if not 0 < self.depth_near_m < self.depth_far_m:
+            raise ValueError(f"need 0 < depth_near_m < depth_far_m, got {self.depth_near_m}, {self.depth_far_m}")
+        names = [o.name for o in self.objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"object names must be unique, got {names}")
+        if len(self.hand.home_joint_positions) != 16:
+            raise ValueError("hand.home_joint_positions needs 16 values (joints '0'..'15')")
+        if len(self.arm.home_tcp_pose) != 7:
+            raise ValueError("arm.home_tcp_pose needs 7 values (x, y, z, qw, qx, qy, qz)")
+
+    @property
+    def timestep_s(self) -> float:
+        return 1.0 / self.physics_hz
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "SimRigConfig":
+        """Build from plain data (YAML/TOML): lists become tuples, `arm`/`hand`/`objects` their dataclasses."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown SimRigConfig keys {sorted(unknown)}; valid keys: {sorted(known)}")
+        kwargs = {}
+        for key, value in values.items():
+            if key == "arm":
+                value = SimArmConfig(**{k: _tuple(v) for k, v in value.items()})
+            elif key == "hand":
+                value = SimHandConfig(**{k: _tuple(v) for k, v in value.items()})
+            elif key == "objects":
+                value = tuple(o if isinstance(o, ObjectSpec) else ObjectSpec(**{k: _tuple(v) for k, v in o.items()})
+                              for o in value)
+            kwargs[key] = _tuple(value)
+        return cls(**kwargs)
+
+
+def _tuple(value):
+    return tuple(value) if isinstance(value, list) else value
+
+
+def initial_object_positions(config: SimRigConfig) -> dict[str, np.ndarray]:
+    """Initial object centres (base frame), with the configured xy jitter drawn deterministically from `seed`."""
+    rng = np.random.default_rng(config.seed)
+    out = {}
+    for spec in config.objects:
+        position = np.array(spec.position, dtype=float)
+        if config.object_position_jitter_m > 0:
+            position[:2] += rng.uniform(-config.object_position_jitter_m, config.object_position_jitter_m, 2)
+        out[spec.name] = position
+    return out
