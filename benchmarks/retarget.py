@@ -1,0 +1,204 @@
+"""Retargeting benchmark: ours vs dex-retargeting 0.5.0 (DexPilot, LEAP right), batch path, tracker end to end.
+
+    python benchmarks/retarget.py            # uses ../shared data next to the repo
+
+Both online retargeters get the same keypoints frame by frame (in alternating blocks of 25 frames) and
+the dex-retargeting `leap_hand_right_dexpilot.yml` settings: wrist `base`, the four `*_tip_head` links, scaling 1.6,
+low-pass alpha 0.2. Errors are measured on what each would command (filtered outputs), with one kinematic model:
+- tip-vector error: mean over frames and the 10 DexPilot vectors of || robot vector - 1.6 x human vector ||;
+- DexPilot cost: the DexPilot objective without its regulariser (pinch projections included), mean over frames.
+Goals: online median <= 0.2 x dex-retargeting's with error no worse; batch >= 2000 frames/s; end to end >= 28 fps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from retarget.config import MediaPipeConfig, RetargetConfig, TrackerConfig  # noqa: E402
+from retarget.keypoints_io import load_keypoints  # noqa: E402
+from retarget.optimizers import RetargetProblem, SeqRetargeter, retarget_batch  # noqa: E402
+
+SHARED = REPO.parent / "shared"
+BLOCK_FRAMES = 25
+DEFAULTS = {
+    "keypoints": SHARED / "data" / "human_hand" / "human_joint_right.pkl",
+    "urdf": SHARED / "data" / "leap_hand" / "leap_hand_right.urdf",
+    "video": SHARED / "data" / "human_hand" / "human_hand_video.mp4",
+    "model": SHARED / "models" / "hand_landmarker.task",
+}
+
+
+def build_dex_retargeting(urdf: Path):
+    """dex-retargeting's SeqRetargeting for LEAP right DexPilot, or (None, reason)."""
+    try:
+        from dex_retargeting.retargeting_config import RetargetingConfig
+    except ImportError as exc:
+        return None, f"dex-retargeting is not installed ({exc}); pip install dex-retargeting==0.5.0 torch six"
+    try:
+        cfg = RetargetingConfig(
+            type="DexPilot",
+            urdf_path=str(urdf),
+            wrist_link_name="base",
+            finger_tip_link_names=["thumb_tip_head", "index_tip_head", "middle_tip_head", "ring_tip_head"],
+            scaling_factor=1.6,
+            low_pass_alpha=0.2,
+        )
+        return cfg.build(), None
+    except Exception as exc:  # noqa: BLE001 - any failure of the reference just drops it from the table
+        return None, f"dex-retargeting could not be set up with {urdf} ({exc})"
+
+
+def errors(problem: RetargetProblem, keypoints: np.ndarray, qpos: np.ndarray) -> tuple[float, float]:
+    """(mean tip-vector error in mm, mean DexPilot cost without the regulariser)."""
+    layout = problem.references.layout
+    robot = problem.objective.robot_vectors(qpos)
+    human = layout.human_vectors(keypoints) * problem.config.dexpilot.scaling
+    tip_error = float(np.mean(np.linalg.norm(robot - human, axis=-1))) * 1000.0
+    refs, weights, _ = problem.references.sequence(keypoints - keypoints[:, :1], np.ones(len(keypoints), bool))
+    cost = problem.objective.cost(qpos, refs, weights, qpos)  # anchor = q: regulariser term is 0
+    return tip_error, float(np.mean(cost))
+
+
+def bench_online(keypoints, urdf: Path):
+    ours = SeqRetargeter(RetargetConfig())
+    dex, reason = build_dex_retargeting(urdf)
+    out_ours, out_dex, t_ours, t_dex, evals = [], [], [], [], []
+    if dex is not None:
+        indices = dex.optimizer.target_link_human_indices
+        order = [list(dex.joint_names).index(name) for name in ours.joint_names]  # dex order -> ours, by name
+    # Alternate blocks of frames between the two: machine load hits both alike, yet each runs with warm caches as
+    # it would alone in a teleop loop (frame-by-frame interleaving slows whichever runs second by ~20%).
+    for start in range(0, len(keypoints), BLOCK_FRAMES):
+        block = keypoints[start : start + BLOCK_FRAMES]
+        if dex is not None:
+            for frame in block:
+                ref = frame[indices[1]] - frame[indices[0]]
+                tic = time.perf_counter()
+                q = dex.retarget(ref)
+                t_dex.append(time.perf_counter() - tic)
+                out_dex.append(np.asarray(q)[order])
+        for frame in block:
+            tic = time.perf_counter()
+            out_ours.append(ours.retarget(frame))
+            t_ours.append(time.perf_counter() - tic)
+            evals.append(ours.diagnostics.iterations)
+    result = {"ours": (np.array(out_ours), np.array(t_ours), float(np.mean(evals)))}
+    if dex is not None:
+        result["dex"] = (np.array(out_dex), np.array(t_dex), None)
+    return result, reason
+
+
+def bench_batch(keypoints, repeats: int):
+    problem = RetargetProblem.build(RetargetConfig())
+    retarget_batch(keypoints[:32], problem=problem)  # warm up
+    best, qpos = np.inf, None
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        qpos = retarget_batch(keypoints, problem=problem)
+        best = min(best, time.perf_counter() - tic)
+    return qpos, len(keypoints) / best
+
+
+def bench_end_to_end(video: Path, model: Path, max_frames: int | None):
+    from retarget.trackers import MediaPipeHandTracker, VideoSource
+
+    retargeter = SeqRetargeter(RetargetConfig())
+    tracked = frames = 0
+    config = TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(model)))
+    with MediaPipeHandTracker(config) as tracker, VideoSource(video) as source:
+        tic = time.perf_counter()
+        for frame in source:
+            hand = tracker.track(frame.rgb, frame.timestamp_ns)
+            retargeter.retarget_frame(hand)
+            frames += 1
+            tracked += hand.tracked
+            if max_frames and frames >= max_frames:
+                break
+        elapsed = time.perf_counter() - tic
+        size = f"{source.width}x{source.height}"
+    return frames / elapsed, frames, tracked, size
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for name, path in DEFAULTS.items():
+        parser.add_argument(f"--{name}", type=Path, default=path, help=f"default: {path}")
+    parser.add_argument("--repeats", type=int, default=3, help="batch timing: best of this many runs")
+    parser.add_argument("--e2e-frames", type=int, default=None, help="limit the end-to-end run to N frames")
+    parser.add_argument("--skip-e2e", action="store_true", help="skip the tracker end-to-end run")
+    args = parser.parse_args(argv)
+    if not args.keypoints.is_file():
+        parser.error(f"keypoint file {args.keypoints} not found (pass --keypoints)")
+    keypoints = load_keypoints(args.keypoints)
+    problem = RetargetProblem.build(RetargetConfig())
+
+    print(f"machine: {_cpu_model()}, {_cpu_count()} CPU cores, Python {platform.python_version()}; "
+          f"{len(keypoints)} frames of {args.keypoints.name}")  # fmt: skip
+    online, reason = bench_online(keypoints, args.urdf)
+    if reason:
+        print(f"NOTE: {reason}; reporting ours only")
+    rows = []
+    for name, label in (("dex", "dex-retargeting 0.5.0 DexPilot (online)"), ("ours", "adaptac DexPilot (online)")):
+        if name not in online:
+            continue
+        qpos, times, evals = online[name]
+        tip, cost = errors(problem, keypoints, qpos)
+        rows.append((label, f"{np.median(times) * 1e3:.3f}", f"{np.percentile(times, 95) * 1e3:.3f}",
+                     f"{1.0 / np.mean(times):.0f}", f"{tip:.1f}", f"{cost:.4f}",
+                     "" if evals is None else f"{evals:.1f}"))  # fmt: skip
+    qpos_batch, batch_fps = bench_batch(keypoints, args.repeats)
+    tip, cost = errors(problem, keypoints, qpos_batch)
+    rows.append(("adaptac DexPilot (batch, offline)", "", "", f"{batch_fps:.0f}", f"{tip:.1f}", f"{cost:.4f}", ""))
+    header = ("path", "median ms", "p95 ms", "frames/s", "tip-vec err mm", "DexPilot cost", "evals/frame")
+    _table(header, rows)
+    if "dex" in online:
+        ratio = np.median(online["ours"][1]) / np.median(online["dex"][1])
+        print(f"online median ratio ours / dex-retargeting: {ratio:.2f} (goal <= 0.20)")
+    print(f"batch: {batch_fps:.0f} frames/s (goal >= 2000)")
+
+    if not args.skip_e2e:
+        if not (args.video.is_file() and args.model.is_file()):
+            print(f"end to end: skipped ({args.video} or {args.model} missing)")
+        else:
+            fps, frames, tracked, size = bench_end_to_end(args.video, args.model, args.e2e_frames)
+            print(f"end to end (decode {size} + MediaPipe + DexPilot): {fps:.1f} fps over {frames} frames, "
+                  f"{tracked} tracked (goal >= 28 fps)")  # fmt: skip
+    return 0
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def _table(header, rows) -> None:
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    line = " | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))
+    print(line)
+    print("-+-".join("-" * w for w in widths))
+    for row in rows:
+        print(" | ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

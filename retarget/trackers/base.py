@@ -1,0 +1,166 @@
+"""The hand-tracker interface and what all backends share: wrist pose estimation and frame construction."""
+
+from __future__ import annotations
+
+import abc
+import math
+
+import cv2
+import numpy as np
+
+from adaptac_collect.clock import now_ns
+from adaptac_collect.devices.base import CameraIntrinsics, OperatorHandFrame
+from retarget.config import NUM_KEYPOINTS, WRIST, TrackerConfig, WristPoseConfig
+from retarget.mano_frame import to_mano_frame
+
+# wrist-pose estimation methods (reported by `estimate_wrist_pose`)
+POSE_FROM_DEPTH = "depth"
+POSE_FROM_PNP = "pnp"
+
+
+def check_image(image_rgb) -> np.ndarray:
+    if not isinstance(image_rgb, np.ndarray) or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        shape = getattr(image_rgb, "shape", None)
+        raise ValueError(f"expected an RGB image of shape (H, W, 3), got {type(image_rgb).__name__} of shape {shape}")
+    if image_rgb.dtype != np.uint8:
+        raise ValueError(f"expected a uint8 RGB image, got dtype {image_rgb.dtype}; convert with .astype(np.uint8)")
+    return np.ascontiguousarray(image_rgb)
+
+
+def default_intrinsics(width: int, height: int, cfg: WristPoseConfig) -> CameraIntrinsics:
+    """Pinhole with the configured horizontal field of view, centred principal point, no distortion."""
+    focal = 0.5 * width / math.tan(math.radians(cfg.default_horizontal_fov_deg) / 2.0)
+    return CameraIntrinsics(width, height, focal, focal, width / 2.0, height / 2.0)
+
+
+def _depth_at(depth: np.ndarray, pixel: np.ndarray, intrinsics: CameraIntrinsics, cfg: WristPoseConfig) -> float | None:
+    """Median valid depth (m) in a small window around `pixel`, None when there is none."""
+    h, w = depth.shape[:2]
+    u, v = int(round(pixel[0])), int(round(pixel[1]))
+    r = cfg.depth_window_px // 2
+    if not (0 <= u < w and 0 <= v < h):
+        return None
+    window = depth[max(0, v - r) : v + r + 1, max(0, u - r) : u + r + 1].astype(np.float64) * intrinsics.depth_scale_m
+    valid = window[(window >= cfg.min_valid_depth_m) & (window <= cfg.max_valid_depth_m)]
+    return float(np.median(valid)) if valid.size else None
+
+
+def estimate_wrist_pose(
+    landmarks_3d: np.ndarray,
+    keypoints_2d: np.ndarray,
+    mano_rotation: np.ndarray,
+    image_size: tuple[int, int],
+    cfg: WristPoseConfig,
+    intrinsics: CameraIntrinsics | None = None,
+    depth: np.ndarray | None = None,
+) -> tuple[np.ndarray, str]:
+    """Pose (4x4) of the MANO wrist frame in the camera frame, and the method used.
+
+    Orientation and a first position come from PnP between the tracker's metric 3D landmarks (scaled by the hand-size
+    prior) and the 2D keypoints; with depth + intrinsics the wrist position is replaced by the deprojected depth at
+    the wrist pixel when that pixel has a valid reading.
+    `mano_rotation` is the MANO frame's rotation in the landmarks' frame (from `to_mano_frame`).
+    """
+    width, height = image_size
+    k = intrinsics if intrinsics is not None else default_intrinsics(width, height, cfg)
+    camera_matrix = k.matrix()
+    dist = np.asarray(k.distortion, dtype=np.float64)
+    object_points = (landmarks_3d - landmarks_3d[WRIST]) * cfg.hand_size_scale
+    image_points = np.ascontiguousarray(keypoints_2d, dtype=np.float64)
+    ok, rvec, tvec = cv2.solvePnP(object_points, image_points, camera_matrix, dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        raise RuntimeError("solvePnP failed on the hand keypoints")
+    rotation_pnp, _ = cv2.Rodrigues(rvec)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation_pnp @ mano_rotation
+    pose[:3, 3] = tvec[:, 0]
+    method = POSE_FROM_PNP
+    if depth is not None and intrinsics is not None:
+        z = _depth_at(depth, keypoints_2d[WRIST], intrinsics, cfg)
+        if z is not None:
+            undistorted = cv2.undistortPoints(image_points[WRIST].reshape(1, 1, 2), camera_matrix, dist)[0, 0]
+            pose[:3, 3] = np.array([undistorted[0] * z, undistorted[1] * z, z])
+            method = POSE_FROM_DEPTH
+    return pose, method
+
+
+def nan_frame(
+    timestamp_ns: int, handedness: str = "", score: float = 0.0, image: np.ndarray | None = None
+) -> OperatorHandFrame:
+    """An untracked frame: NaN keypoints and pose, so nothing downstream can use them by accident."""
+    return OperatorHandFrame(
+        keypoints_3d=np.full((NUM_KEYPOINTS, 3), np.nan),
+        keypoints_2d=np.full((NUM_KEYPOINTS, 2), np.nan),
+        handedness=handedness,
+        score=float(score),
+        wrist_pose_camera=np.full((4, 4), np.nan),
+        tracked=False,
+        host_time_ns=now_ns(),
+        device_time_ns=int(timestamp_ns),
+        image=image,
+    )
+
+
+def tracked_frame(
+    landmarks_3d: np.ndarray,
+    keypoints_2d: np.ndarray,
+    handedness: str,
+    score: float,
+    timestamp_ns: int,
+    image_rgb: np.ndarray,
+    config: TrackerConfig,
+    depth: np.ndarray | None,
+    intrinsics: CameraIntrinsics | None,
+) -> OperatorHandFrame:
+    """Build a tracked frame from metric 3D landmarks (camera-aligned) and pixel keypoints; NaN -> untracked."""
+    image = image_rgb if config.keep_image else None
+    if not (np.all(np.isfinite(landmarks_3d)) and np.all(np.isfinite(keypoints_2d))):
+        return nan_frame(timestamp_ns, handedness, score, image)
+    try:
+        keypoints_mano, rotation = to_mano_frame(landmarks_3d, config.side)
+    except ValueError:  # degenerate palm
+        return nan_frame(timestamp_ns, handedness, score, image)
+    h, w = image_rgb.shape[:2]
+    try:
+        pose, _ = estimate_wrist_pose(
+            landmarks_3d, keypoints_2d, rotation, (w, h), config.wrist_pose, intrinsics, depth
+        )
+    except (RuntimeError, cv2.error):
+        # The hand shape is still good for the fingers; a NaN pose makes the arm mapping hold its target.
+        pose = np.full((4, 4), np.nan)
+    return OperatorHandFrame(
+        keypoints_3d=keypoints_mano,
+        keypoints_2d=np.asarray(keypoints_2d, dtype=np.float64),
+        handedness=handedness,
+        score=float(score),
+        wrist_pose_camera=pose,
+        tracked=True,
+        host_time_ns=now_ns(),
+        device_time_ns=int(timestamp_ns),
+        image=image,
+    )
+
+
+class HandTracker(abc.ABC):
+    """Image (+ optional depth) -> `OperatorHandFrame` for the configured hand side."""
+
+    side: str
+
+    @abc.abstractmethod
+    def track(
+        self,
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> OperatorHandFrame:
+        """Track the hand in one frame; never raises for "no hand" (returns tracked=False)."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release the model."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

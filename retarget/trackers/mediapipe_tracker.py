@@ -1,0 +1,142 @@
+"""MediaPipe Tasks `HandLandmarker` (VIDEO mode) behind the `HandTracker` interface."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from adaptac_collect.devices.base import CameraIntrinsics, OperatorHandFrame
+from retarget.config import (
+    HAND_LANDMARKER_DEFAULT_PATH,
+    HAND_LANDMARKER_ENV_VAR,
+    HAND_LANDMARKER_URL,
+    TrackerConfig,
+)
+from retarget.trackers.base import HandTracker, check_image, nan_frame, tracked_frame
+
+_NS_PER_MS = 1_000_000
+
+
+def resolve_hand_landmarker_model(model_path: str | os.PathLike | None = None) -> Path:
+    """The model file: explicit path, else $ADAPTAC_HAND_LANDMARKER, else ~/.cache/adaptac/hand_landmarker.task."""
+    if model_path:
+        path, source = Path(model_path).expanduser(), "the configured model_path"
+    elif os.environ.get(HAND_LANDMARKER_ENV_VAR):
+        path, source = Path(os.environ[HAND_LANDMARKER_ENV_VAR]).expanduser(), f"${HAND_LANDMARKER_ENV_VAR}"
+    else:
+        path, source = HAND_LANDMARKER_DEFAULT_PATH.expanduser(), "the default cache path"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"MediaPipe hand landmarker model not found at {path} ({source}). Download it from "
+            f"{HAND_LANDMARKER_URL} and save it as {HAND_LANDMARKER_DEFAULT_PATH}, or set {HAND_LANDMARKER_ENV_VAR} "
+            "(or TrackerConfig.mediapipe.model_path) to the downloaded hand_landmarker.task."
+        )
+    return path
+
+
+@dataclass
+class HandDetection:
+    """One hand as MediaPipe reports it."""
+
+    keypoints_2d: np.ndarray  # (21, 2) pixels
+    world_landmarks: np.ndarray  # (21, 3) metres, camera-aligned axes, origin near the hand centre
+    handedness: str  # "right" | "left", as seen in a non-mirrored image
+    score: float  # handedness confidence
+
+
+class MediaPipeHandTracker(HandTracker):
+    def __init__(self, config: TrackerConfig | None = None):
+        self.config = config or TrackerConfig()
+        self.side = self.config.side
+        mp_cfg = self.config.mediapipe
+        self.model_path = resolve_hand_landmarker_model(mp_cfg.model_path)
+        import mediapipe as mp
+        from mediapipe.tasks.python import vision
+        from mediapipe.tasks.python.core.base_options import BaseOptions
+
+        self._mp = mp
+        options = vision.HandLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(self.model_path)),
+            running_mode=vision.RunningMode.VIDEO,
+            num_hands=mp_cfg.num_hands,
+            min_hand_detection_confidence=mp_cfg.min_hand_detection_confidence,
+            min_hand_presence_confidence=mp_cfg.min_hand_presence_confidence,
+            min_tracking_confidence=mp_cfg.min_tracking_confidence,
+        )
+        try:
+            self._landmarker = vision.HandLandmarker.create_from_options(options)
+        except (RuntimeError, ValueError) as exc:
+            raise RuntimeError(
+                f"MediaPipe could not load the hand landmarker model {self.model_path}: {exc}. Re-download it from "
+                f"{HAND_LANDMARKER_URL}."
+            ) from exc
+        self._last_ms: int | None = None
+
+    def _video_timestamp_ms(self, timestamp_ns: int) -> int:
+        """VIDEO mode needs strictly increasing milliseconds: equal or earlier stamps are nudged forward."""
+        ms = int(timestamp_ns) // _NS_PER_MS
+        if self._last_ms is not None and ms <= self._last_ms:
+            ms = self._last_ms + 1
+        self._last_ms = ms
+        return ms
+
+    def detect(self, image_rgb: np.ndarray, timestamp_ns: int) -> list[HandDetection]:
+        """All hands MediaPipe finds in the frame (any side)."""
+        if self._landmarker is None:
+            raise RuntimeError("MediaPipeHandTracker is closed")
+        image_rgb = check_image(image_rgb)
+        h, w = image_rgb.shape[:2]
+        image = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=image_rgb)
+        result = self._landmarker.detect_for_video(image, self._video_timestamp_ms(timestamp_ns))
+        detections = []
+        for landmarks, world, handedness in zip(
+            result.hand_landmarks, result.hand_world_landmarks, result.handedness, strict=True
+        ):
+            px = np.array([[p.x * w, p.y * h] for p in landmarks], dtype=np.float64)
+            xyz = np.array([[p.x, p.y, p.z] for p in world], dtype=np.float64)
+            label = handedness[0].category_name.lower()
+            if self.config.mediapipe.input_is_mirrored:
+                label = "left" if label == "right" else "right"
+            detections.append(HandDetection(px, xyz, label, float(handedness[0].score)))
+        return detections
+
+    def select(self, detections: list[HandDetection]) -> tuple[HandDetection | None, HandDetection | None]:
+        """(best detection of the requested side or None, best detection of the other side or None)."""
+        mine = [d for d in detections if d.handedness == self.side]
+        other = [d for d in detections if d.handedness != self.side]
+        best = max(mine, key=lambda d: d.score) if mine else None
+        best_other = max(other, key=lambda d: d.score) if other else None
+        return best, best_other
+
+    def track(
+        self,
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> OperatorHandFrame:
+        image_rgb = check_image(image_rgb)
+        best, other = self.select(self.detect(image_rgb, timestamp_ns))
+        keep = image_rgb if self.config.keep_image else None
+        if best is None:
+            if other is not None:  # only the wrong hand is visible: untracked, marked with the side seen
+                return nan_frame(timestamp_ns, other.handedness, other.score, keep)
+            return nan_frame(timestamp_ns, image=keep)
+        return tracked_frame(
+            best.world_landmarks, best.keypoints_2d, best.handedness, best.score, timestamp_ns, image_rgb,
+            self.config, depth, intrinsics,
+        )  # fmt: skip
+
+    def close(self) -> None:
+        if getattr(self, "_landmarker", None) is not None:
+            self._landmarker.close()
+            self._landmarker = None
+
+    def __del__(self):
+        # At interpreter shutdown MediaPipe's C API may already be gone.
+        with contextlib.suppress(Exception):
+            self.close()

@@ -1,0 +1,84 @@
+"""Frames from a video file or a camera, RGB, with timestamps."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from adaptac_collect.clock import now_ns
+
+_NS_PER_S = 1_000_000_000
+
+
+@dataclass
+class VideoFrame:
+    index: int
+    timestamp_ns: int  # files: index / fps (from 0); cameras: process clock at capture
+    rgb: np.ndarray  # (H, W, 3) uint8
+
+
+class VideoSource:
+    """Open a video file (path) or a camera (integer id); iterate `VideoFrame`s.
+
+    The first frame is decoded at open time, so a file OpenCV cannot decode fails here with its name in the error.
+    """
+
+    def __init__(self, source: str | int | Path, fps: float | None = None):
+        self.source = source
+        self.is_camera = isinstance(source, int)
+        if not self.is_camera:
+            path = Path(source)
+            if not path.is_file():
+                raise FileNotFoundError(f"video file {path} does not exist")
+            self._cap = cv2.VideoCapture(str(path))
+            what = f"video file {path}"
+        else:
+            self._cap = cv2.VideoCapture(source)
+            what = f"camera {source}"
+        if not self._cap.isOpened():
+            raise ValueError(f"cannot open {what}: OpenCV has no backend that decodes it (is it a video?)")
+        ok, bgr = self._cap.read()
+        if not ok or bgr is None:
+            self._cap.release()
+            raise ValueError(f"cannot decode {what}: no frame could be read (corrupt, empty or unsupported codec)")
+        self._pending = bgr
+        reported = self._cap.get(cv2.CAP_PROP_FPS)
+        self.fps = float(fps or (reported if reported and reported > 0 else 30.0))
+        self.width = int(bgr.shape[1])
+        self.height = int(bgr.shape[0])
+        count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.frame_count = count if (count > 0 and not self.is_camera) else None
+        self._index = 0
+
+    def read(self) -> VideoFrame | None:
+        """The next frame, or None at the end of a file."""
+        if self._cap is None:
+            raise RuntimeError(f"VideoSource {self.source} is closed")
+        if self._pending is not None:
+            bgr, self._pending = self._pending, None
+        else:
+            ok, bgr = self._cap.read()
+            if not ok or bgr is None:
+                return None
+        stamp = now_ns() if self.is_camera else int(round(self._index * _NS_PER_S / self.fps))
+        frame = VideoFrame(self._index, stamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        self._index += 1
+        return frame
+
+    def __iter__(self):
+        while (frame := self.read()) is not None:
+            yield frame
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
