@@ -30,7 +30,9 @@ def _convert(value, annotation, where: str):
                 return _convert(value, option, where)
             except ConfigError as exc:
                 errors.append(str(exc))
-        raise ConfigError(f"{where}: {value!r} fits none of {annotation}")
+        if len(errors) == 1:
+            raise ConfigError(errors[0])
+        raise ConfigError(f"{where}: {value!r} fits none of {annotation} ({'; '.join(errors)})")
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping for {annotation.__name__}, got {value!r}")
@@ -43,7 +45,7 @@ def _convert(value, annotation, where: str):
             return tuple(_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-        return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(args, value)))
+        return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
     if origin in (list,):
         (arg,) = typing.get_args(annotation)
         return [_convert(v, arg, f"{where}[{i}]") for i, v in enumerate(value)]

@@ -1,0 +1,137 @@
+"""RealSense driver on recordings made with pyrealsense2's software_device and recorder, played back through
+`enable_device_from_file` exactly as a file from a real camera would be."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+try:
+    import pyrealsense2  # noqa: F401
+except ImportError as exc:  # pragma: no cover - depends on the machine
+    pytest.skip(
+        f"pyrealsense2 cannot be imported ({exc}); pip install 'adaptac[realsense]' and apt-get install libusb-1.0-0",
+        allow_module_level=True,
+    )
+
+from fakes.realsense_recording import record_synthetic_rgbd, synthetic_frame  # noqa: E402
+
+from adaptac_collect.devices.base import DeviceDisconnected, DeviceError, DeviceTimeout  # noqa: E402
+from adaptac_collect.devices.real_config import RealSenseConfig  # noqa: E402
+from adaptac_collect.devices.realsense import RealSenseCamera, open_realsense_cameras  # noqa: E402
+
+FPS = 30
+SKIPPED = (12, 13)
+NUMBERS = [n for n in range(30) if n not in SKIPPED]
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rs") / "synthetic.db3"
+    record_synthetic_rgbd(path, NUMBERS, fps=FPS)
+    assert path.exists() and path.stat().st_size > 0
+    return path
+
+
+def _config(path, **kw):
+    return RealSenseConfig(name="front", width=64, height=48, fps=FPS, playback_file=str(path), **kw)
+
+
+def _drain(camera):
+    frames = []
+    with pytest.raises(DeviceDisconnected, match="end of the recording"):
+        while True:
+            frames.append(camera.read(timeout_s=3.0))
+    return frames
+
+
+def test_playback_frames_intrinsics_and_timestamps(recording):
+    camera = RealSenseCamera(_config(recording, frame_timeout_s=0.5))
+    with camera:
+        intr = camera.intrinsics
+        frames = _drain(camera)
+        stats = camera.stats()
+    assert (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy) == (64, 48, 50.0, 50.0, 32.0, 24.0)
+    assert intr.depth_scale_m == pytest.approx(0.001, rel=1e-4) and intr.distortion_model == "plumb_bob"
+    assert len(frames) >= len(NUMBERS) - 3  # playback may lose a frame at start-up, never in the middle
+    numbers = [f.frame_index for f in frames]
+    assert numbers == sorted(set(numbers)) and numbers[-1] == NUMBERS[-1]
+    for frame in frames:
+        spec = synthetic_frame(frame.frame_index, FPS)
+        assert frame.color.shape == (48, 64, 3) and frame.color.dtype == np.uint8
+        assert np.abs(frame.color[24, 32].astype(int) - spec.color).max() <= 2
+        assert frame.depth.shape == (48, 64) and frame.depth.dtype == np.uint16
+        assert frame.depth[24, 32] == spec.depth_mm  # depth aligned to colour
+    assert stats["dropped"] == len(SKIPPED)  # the gap in frame numbers
+    assert stats["timestamp_domain"] == "hardware_clock"
+    device_times = np.array([f.device_time_ns for f in frames], dtype=np.int64)
+    host_times = np.array([f.host_time_ns for f in frames], dtype=np.int64)
+    assert np.all(np.diff(device_times) > 0)
+    assert np.all(device_times <= host_times)  # the mapped device stamp never runs ahead of arrival
+    steps_ms = np.diff(device_times) / 1e6 / np.diff(numbers)
+    assert np.median(steps_ms) == pytest.approx(1000 / FPS, abs=3.0)  # the camera's own clock, not arrival jitter
+    assert camera.extrinsics_base_from_camera.shape == (4, 4)
+
+
+def test_stall_reconnects_then_gives_up_after_the_budget(recording, tmp_path):
+    copy = tmp_path / "copy.db3"
+    copy.write_bytes(recording.read_bytes())
+    camera = RealSenseCamera(_config(copy, frame_timeout_s=0.3, reconnect_attempts=2, reconnect_interval_s=0.05))
+    with camera:
+        first = [camera.read(timeout_s=3.0) for _ in range(3)]
+        camera.playback.pause()  # the stream stalls like an unplugged camera
+        resumed = None
+        for _ in range(200):
+            frame = camera.read(timeout_s=3.0)
+            if frame.frame_index < first[-1].frame_index:
+                resumed = frame  # the reopened stream starts again
+                break
+        assert resumed is not None and camera.stats()["reconnects"] == 1
+        camera.playback.pause()
+        os.remove(copy)  # now reopening fails every time
+        with pytest.raises(DeviceDisconnected, match="2 reconnect attempts failed"):
+            for _ in range(200):
+                camera.read(timeout_s=3.0)
+    assert camera.stats()["reconnects"] == 1
+
+
+def test_missing_serial_and_file_give_clear_errors(tmp_path):
+    with pytest.raises(DeviceError, match="serial 0000000000.*connected RealSense serials"):
+        RealSenseCamera(RealSenseConfig(serial="0000000000")).start()
+    with pytest.raises(DeviceError, match="does not exist"):
+        RealSenseCamera(_config(tmp_path / "nope.db3")).start()
+    with pytest.raises(DeviceError, match="before start"):
+        RealSenseCamera(_config(tmp_path / "nope.db3")).read(0.01)
+
+
+def test_open_several_cameras(recording):
+    configs = [
+        RealSenseConfig(name=name, width=64, height=48, fps=FPS, serial=serial, playback_file=str(recording))
+        for name, serial in (("left", "a"), ("right", "b"))
+    ]
+    cameras = open_realsense_cameras(configs)
+    try:
+        for camera in cameras:
+            frame = camera.read(timeout_s=3.0)
+            assert frame.color.shape == (48, 64, 3)
+    finally:
+        for camera in cameras:
+            camera.close()
+    with pytest.raises(DeviceError, match="needs its `serial`"):
+        open_realsense_cameras([RealSenseConfig(name="a"), RealSenseConfig(name="b")])
+
+
+def test_read_times_out_while_paused(recording):
+    camera = RealSenseCamera(_config(recording, frame_timeout_s=5.0))
+    with camera:
+        camera.read(timeout_s=3.0)
+        camera.playback.pause()
+        for _ in range(40):  # drain what was already queued
+            try:
+                camera.read(timeout_s=0.2)
+            except DeviceTimeout:
+                break
+        else:
+            pytest.fail("frames kept coming while paused")
