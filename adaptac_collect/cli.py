@@ -61,10 +61,13 @@ def cmd_record(args) -> int:
     from adaptac_collect.recorder import Recorder
     from adaptac_collect.record_config import build_recording_rig
 
+    from adaptac_collect.devices.base import DeviceError
+    from adaptac_collect.episode_reader import EpisodeError
+
     try:
         config = _record_config(args)
         rig, controller = build_recording_rig(args.rig, config, replay_source=args.source)
-    except (ConfigError, FileNotFoundError, ValueError) as exc:
+    except (ConfigError, FileNotFoundError, ValueError, DeviceError, EpisodeError) as exc:
         return _fail(str(exc))
     from adaptac_collect.rigs import episode_path_for, new_episode_info
 
@@ -91,7 +94,7 @@ def cmd_record(args) -> int:
                                                             else " until Ctrl-C"))
     try:
         episode_path = recorder.run(duration, progress=_progress_printer(args.quiet), stop_event=stop)
-    except RuntimeError as exc:
+    except (RuntimeError, DeviceError) as exc:
         return _fail(str(exc))
     finally:
         rig.close()

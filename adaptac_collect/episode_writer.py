@@ -166,6 +166,14 @@ class EpisodeWriter:
         publish_without_overwrite(self.recording_path, self.episode_path)
         return self.episode_path
 
+    def discard_if_empty(self) -> None:
+        """Close and delete the recording file if no message was written (a device failed to start)."""
+        if self._closed or self.messages_written:
+            return
+        self._closed = True
+        self._stream.close()
+        self.recording_path.unlink(missing_ok=True)
+
     def abort(self) -> None:
         """Stop writing but keep what is on disk as a `.recording` file for `repair` (used on fatal errors)."""
         if self._closed:

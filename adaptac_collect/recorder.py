@@ -340,8 +340,18 @@ class Recorder:
         self._started_ns = clock.now_ns()
         self._cpu_start = time.process_time()
         d = self.devices
-        for device in d.all():
-            device.start()
+        try:
+            for device in d.all():
+                device.start()
+        except BaseException:
+            # Nothing was recorded yet: leave no empty episode behind, and release what did start.
+            for device in d.all():
+                try:
+                    device.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            self._writer.discard_if_empty()
+            raise
         self._writer_thread = threading.Thread(target=self._writer_loop, name="recorder-writer", daemon=True)
         self._writer_thread.start()
         for name, camera in d.cameras.items():

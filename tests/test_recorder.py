@@ -187,3 +187,17 @@ def test_sigterm_finishes_the_file_cleanly(tmp_path):
     with Episode(out) as episode:
         assert episode.end_record is not None
         assert episode.verify() > 0
+
+
+class _UnpluggedCamera(synthetic.SyntheticCamera):
+    def start(self):
+        raise DeviceDisconnected("camera front (serial 123) is not connected")
+
+
+def test_device_failing_to_start_leaves_no_file(tmp_path):
+    rig = build_synthetic_rig(SMALL)
+    devices = RigDevices(cameras={"main": _UnpluggedCamera(SMALL)}, tactile=rig.devices.tactile)
+    recorder = Recorder(tmp_path / "x.mcap", new_episode_info("unit", "t", rig), devices)
+    with pytest.raises(DeviceDisconnected, match="not connected"):
+        recorder.run(1.0)
+    assert list(tmp_path.iterdir()) == []
