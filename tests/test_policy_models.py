@@ -1,0 +1,475 @@
+"""AdapTac policy networks (policy.models): tactile GAT, fusion, diffusion heads, the assembled policy and configs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from adaptac_collect.tactile_layout import NUM_PADS, TAXELS_PER_PAD, taxel_neighbours
+from policy import VARIANTS, PolicyConfig, paper_label, policy_config
+from policy.config import (
+    ActionHeadConfig,
+    ContactGatingConfig,
+    DiffusionConfig,
+    ForceLossSchedule,
+    FusionConfig,
+    TactileConfig,
+    TactilePretrainConfig,
+)
+from policy.models import (
+    EMA,
+    AdapTacPolicy,
+    ConditionalUnet1D,
+    ContactGatingFusion,
+    DiffusionHead,
+    EMAConfig,
+    ForceGuidedAttentionFusion,
+    TactileEncoder,
+    TactileGAT,
+    TactilePretrainer,
+    TransformerDenoiser,
+    collate,
+    tactile_edge_index,
+)
+from policy.models.ema import ema_decay
+from policy.models.tactile import GATLayer
+from policy.models.vision import SparsePositionalEncoding, VisualEncoder, tokenize
+from policy.sparse import SparseTensor, voxelize
+
+TINY = policy_config("ours", size="tiny")
+
+
+def make_sample(cfg: PolicyConfig, g: torch.Generator, contact: bool = False) -> dict:
+    """A sample dict in the dataset contract: a voxelised box-and-table cloud, tactile, forces, action."""
+    table = torch.rand(600, 3, generator=g) * torch.tensor([0.65, 0.5, 0.0]) + torch.tensor([0.0, 0.0, 0.45])
+    box = torch.rand(300, 3, generator=g) * 0.1 + torch.rand(3, generator=g) * 0.3
+    v = voxelize(torch.cat([table, box]), None, 0.02)
+    force_scale = 12.0 if contact else 0.5
+    return dict(
+        cloud_coords=v.coords,
+        cloud_feats=v.feats,
+        tactile=torch.randn(120, 12, generator=g),
+        obs_net_force=torch.randn(3, generator=g) * force_scale,
+        future_net_force=torch.randn(cfg.force_head.future_horizon, 3, generator=g) * force_scale,
+        action=torch.rand(cfg.action_head.horizon, 25, generator=g) * 2 - 1,
+    )
+
+
+def make_batch(cfg: PolicyConfig, n: int = 3, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return collate([make_sample(cfg, g, contact=i % 2 == 0) for i in range(n)])
+
+
+# --------------------------------------------------------------------------------------------- configs
+def test_every_paper_row_has_a_variant_with_the_expected_structure():
+    expected = {
+        "RISE": ("vision_only", "none", "observed"),
+        "3DTacDex-P": ("concat", "none", "observed"),
+        "FoAR": ("contact_gating", "none", "observed"),
+        "Ours w/o FFPG & FGAF": ("concat", "none", "observed"),
+        "Ours w/o FFPG": ("force_attention", "none", "observed"),
+        "Ours w/o FFP & FFG, w OFP & OFG": ("force_attention", "observed", "observed"),
+        "Ours w/o FFG, w OFG": ("force_attention", "future", "observed"),
+        "Ours": ("force_attention", "future", "observed+predicted"),
+    }
+    got = {}
+    for variant in VARIANTS:
+        cfg = policy_config(variant)
+        got[paper_label(variant)] = (cfg.fusion, cfg.force_target, cfg.guide)
+    assert got == expected
+
+
+def test_full_size_config_matches_the_released_sizes():
+    cfg = policy_config("ours")
+    assert cfg.vision.encoder.stage_channels == (64, 128, 256, 512) and cfg.vision.encoder.total_stride == 32
+    assert cfg.vision.readout.hidden_dim == 512 and cfg.vision.readout.max_tokens == 100
+    assert cfg.tactile.node_dim == 128 and cfg.tactile.layers == 3 and cfg.tactile.heads == 4
+    assert cfg.action_head.action_dim == 25 and cfg.action_head.horizon == 20
+    assert cfg.action_head.diffusion.train_timesteps == 100 and cfg.action_head.diffusion.inference_steps == 20
+    assert cfg.force_head.diffusion.prediction_type == "sample"
+    assert cfg.condition_dim == 512 and cfg.guide_frames == 1 + cfg.force_head.future_horizon
+    assert policy_config("3dtacdex_p").condition_dim == 1024 and policy_config("rise").condition_dim == 512
+
+
+def test_invalid_configs_are_rejected_with_a_reason():
+    with pytest.raises(ValueError, match="unknown policy variant"):
+        policy_config("ours_plus")
+    with pytest.raises(ValueError, match="needs a force head"):
+        PolicyConfig(fusion="force_attention", force_target="none", guide="observed+predicted")
+    with pytest.raises(ValueError, match="no force query"):
+        PolicyConfig(fusion="concat", force_target="future")
+    with pytest.raises(ValueError, match="divisible"):
+        ActionHeadConfig(horizon=10, down_dims=(64, 128, 256))
+
+
+def test_force_loss_schedule():
+    s = ForceLossSchedule()
+    assert [s.weight(p) for p in (0.0, 0.5, 0.625, 0.75, 1.0)] == [0.0, 0.0, 0.5, 1.0, 1.0]
+
+
+# --------------------------------------------------------------------------------------------- tactile
+def test_tactile_graph_is_the_four_neighbour_grid_of_each_pad_with_self_loops():
+    edges = tactile_edge_index()
+    per_pad = 2 * len(taxel_neighbours()) + TAXELS_PER_PAD
+    assert edges.shape == (2, NUM_PADS * per_pad)
+    pads = edges // TAXELS_PER_PAD
+    assert torch.equal(pads[0], pads[1])  # no edges between pads
+    pairs = {tuple(e) for e in edges.T.tolist()}
+    assert all((d, s) in pairs for s, d in pairs)  # symmetric
+    assert all((i, i) in pairs for i in range(NUM_PADS * TAXELS_PER_PAD))
+    degree = torch.bincount(edges[1], minlength=120)
+    assert degree.min() == 3 and degree.max() == 5  # corner (2 + self) .. interior (4 + self)
+
+
+def test_full_size_gat_shapes_and_parameter_count():
+    gat = TactileGAT(TactileConfig())
+    out = gat(torch.randn(2, 120, 12))
+    assert out.shape == (2, 120, 128)
+    # 3DTacDex's encoder.pt is ~148 KB of float32, i.e. ~37k parameters.
+    assert 35_000 < sum(p.numel() for p in gat.parameters()) < 39_000
+    encoder = TactileEncoder(TactileConfig())
+    assert encoder(torch.randn(2, 120, 12)).shape == (2, 512)
+    with pytest.raises(ValueError, match="120, 12"):
+        encoder(torch.randn(2, 15, 12))
+
+
+def test_gat_is_permutation_equivariant_when_the_graph_is_relabelled():
+    torch.manual_seed(0)
+    gat = TactileGAT(dataclasses.replace(TactileConfig(), hidden_per_head=8, heads=2)).eval()
+    x = torch.randn(2, 120, 12)
+    perm = torch.randperm(120)
+    inverse = torch.argsort(perm)
+    relabelled = inverse[gat.edge_index]
+    out = gat(x)
+    torch.testing.assert_close(gat(x[:, perm], relabelled), out[:, perm], rtol=1e-5, atol=1e-5)
+    # With the fixed graph, permuting taxels changes the result: the graph carries the taxel layout.
+    assert not torch.allclose(gat(x[:, perm]), out[:, perm], atol=1e-3)
+
+
+def test_gat_layer_attention_is_a_softmax_over_incoming_edges():
+    layer = GATLayer(4, 3, heads=2)
+    x = torch.randn(1, 3, 4)
+    # Node 2 has only a self-loop: its output is its own projection plus bias.
+    edges = torch.tensor([[0, 1, 0, 1, 2], [1, 0, 0, 1, 2]])
+    out = layer(x, edges)
+    torch.testing.assert_close(out[0, 2], layer.linear(x[0, 2]) + layer.bias)
+    # Node 0 averages nodes 0 and 1 with weights in (0, 1): its output lies between them per channel.
+    h = layer.linear(x[0]) + layer.bias
+    lo, hi = torch.minimum(h[0], h[1]), torch.maximum(h[0], h[1])
+    assert bool(((out[0, 0] >= lo - 1e-6) & (out[0, 0] <= hi + 1e-6)).all())
+
+
+def test_tactile_pretraining_loss_decreases_and_checkpoint_loads(tmp_path):
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TactileConfig(), hidden_per_head=8, heads=2)
+    pretrainer = TactilePretrainer(TactileGAT(cfg), TactilePretrainConfig(mask_rate=0.05))
+    tactile = torch.randn(8, 120, 12)
+    net_force = tactile[..., 9:12].sum(1)
+    mask = pretrainer.sample_mask(8, tactile.device)
+    assert mask.sum() == round(0.05 * 8 * 120)
+    assert pretrainer.sample_mask(1, tactile.device).sum() >= 1
+    opt = torch.optim.Adam(pretrainer.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(15):
+        loss, parts = pretrainer(tactile, net_force, mask)
+        assert set(parts) == {"reconstruction", "net_force"} and torch.isfinite(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+    path = tmp_path / "tactile_gat.pt"
+    torch.save(pretrainer.encoder.state_dict(), path)
+    encoder = TactileEncoder(dataclasses.replace(cfg, pretrained_path=str(path)))
+    for a, b in zip(encoder.gat.state_dict().values(), pretrainer.encoder.state_dict().values()):
+        assert torch.equal(a, b)
+    with pytest.raises(FileNotFoundError, match="pretraining"):
+        TactileEncoder(dataclasses.replace(cfg, pretrained_path=str(tmp_path / "missing.pt")))
+
+
+# ---------------------------------------------------------------------------------------------- fusion
+def test_force_guided_attention_weights_sum_to_one_and_follow_the_force():
+    torch.manual_seed(0)
+    fusion = ForceGuidedAttentionFusion(16, 16, 6, FusionConfig(hidden_dim=16, heads=4, feedforward_dim=16))
+    visual, tactile = torch.randn(4, 16), torch.randn(4, 16)
+    force = torch.randn(4, 6)
+    for mode in ("train", "eval"):
+        getattr(fusion, mode)()
+        fused, info = fusion(visual, tactile, force)
+        assert fused.shape == (4, 16)
+        assert info["attention"].shape == (4, 2) and info["attention_per_head"].shape == (4, 4, 2)
+        torch.testing.assert_close(info["attention"].sum(-1), torch.ones(4))
+        torch.testing.assert_close(info["attention_per_head"].sum(-1), torch.ones(4, 4))
+    _, other = fusion(visual, tactile, force + 3.0)
+    assert (other["attention"] - info["attention"]).abs().max() > 1e-3
+    # The query is the force alone: the same force gives the same weights whatever the batch order.
+    _, swapped = fusion(visual.flip(0), tactile.flip(0), force.flip(0))
+    torch.testing.assert_close(swapped["attention"], info["attention"].flip(0))
+
+
+def test_contact_gating_interpolates_between_tactile_and_no_contact_token():
+    gate = ContactGatingFusion(8, 8, ContactGatingConfig(classifier_hidden=(8,)))
+    visual, tactile = torch.randn(3, 8), torch.randn(3, 8)
+    fused, info = gate(visual, tactile)
+    p = info["contact_probability"][:, None]
+    assert fused.shape == (3, 16) and bool(((p > 0) & (p < 1)).all())
+    torch.testing.assert_close(fused[:, :8], visual)
+    torch.testing.assert_close(fused[:, 8:], p * tactile + (1 - p) * gate.no_contact)
+
+
+def test_foar_contact_labels_use_the_force_threshold():
+    model = AdapTacPolicy(policy_config("foar", size="tiny"))
+    h = TINY.force_head.future_horizon
+    batch = {
+        "obs_net_force": torch.tensor([[0.0, 0.0, 9.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]),
+        "future_net_force": torch.zeros(3, h, 3),
+    }
+    batch["future_net_force"][1, -1] = torch.tensor([6.0, 6.0, 0.0])  # |F| = 8.5 N > 8 N
+    assert model.contact_labels(batch).tolist() == [True, True, False]
+
+
+# ------------------------------------------------------------------------------------- diffusion heads
+def test_unet_shapes_and_prepared_sampling_equals_plain_forward():
+    torch.manual_seed(0)
+    cfg = TINY.action_head
+    unet = ConditionalUnet1D(25, 12, cfg).eval()
+    x, t, cond = torch.randn(2, cfg.horizon, 25), torch.tensor([3, 70]), torch.randn(2, 12)
+    assert unet(x, t, cond).shape == (2, cfg.horizon, 25)
+    steps = torch.tensor([90, 50, 10])
+    prepared = unet.prepare(cond, steps)
+    for i, step in enumerate(steps):
+        torch.testing.assert_close(unet.denoise(x, prepared[i]), unet(x, step.expand(2), cond), rtol=1e-5, atol=1e-5)
+
+
+def test_force_transformer_is_causal_and_prepared_sampling_equals_plain_forward():
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY.force_head, attention_dropout=0.0)
+    den = TransformerDenoiser(3, 5, 10, 1, cfg).eval()
+    x, t, cond = torch.randn(2, 5, 3), torch.tensor([5, 60]), torch.randn(2, 1, 10)
+    out = den(x, t, cond)
+    assert out.shape == (2, 5, 3)
+    later = x.clone()
+    later[:, 3:] += 1.0
+    changed = den(later, t, cond)
+    torch.testing.assert_close(changed[:, :3], out[:, :3])  # steps 0..2 do not see steps 3, 4
+    assert (changed[:, 3:] - out[:, 3:]).abs().max() > 1e-4
+    steps = torch.tensor([80, 20])
+    prepared = den.prepare(cond, steps)
+    for i, step in enumerate(steps):
+        torch.testing.assert_close(den.denoise(x, prepared[i]), den(x, step.expand(2), cond), rtol=1e-5, atol=1e-5)
+
+
+class CountingDenoiser(torch.nn.Module):
+    def __init__(self, inner):
+        super().__init__()
+        self.inner, self.calls = inner, 0
+
+    def prepare(self, cond, timesteps):
+        self.timesteps = timesteps.tolist()
+        return self.inner.prepare(cond, timesteps)
+
+    def denoise(self, sample, context):
+        self.calls += 1
+        return self.inner.denoise(sample, context)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_ddim_sampling_runs_twenty_steps_and_loss_returns_clean_estimate(prediction):
+    torch.manual_seed(0)
+    diffusion = DiffusionConfig(prediction_type=prediction)
+    counting = CountingDenoiser(ConditionalUnet1D(25, 12, TINY.action_head))
+    head = DiffusionHead(counting, TINY.action_head.horizon, 25, diffusion)
+    assert head.scheduler.config.num_train_timesteps == 100
+    assert head.scheduler.config.beta_schedule == "squaredcos_cap_v2"
+    sample = head.sample(torch.randn(2, 12))
+    assert sample.shape == (2, TINY.action_head.horizon, 25) and counting.calls == 20
+    assert counting.timesteps == sorted(counting.timesteps, reverse=True) and len(set(counting.timesteps)) == 20
+    assert sample.abs().max() <= 1.0 + 1e-6 or prediction == "sample"
+    target = torch.rand(2, TINY.action_head.horizon, 25) * 2 - 1
+    head.denoiser = counting.inner
+    loss, x0 = head.loss(target, torch.randn(2, 12))
+    assert torch.isfinite(loss) and x0.shape == target.shape
+    with pytest.raises(ValueError, match="diffusion target"):
+        head.loss(target[:, :3], torch.randn(2, 12))
+
+
+def test_future_force_head_shapes():
+    cfg = TINY.force_head
+    head = DiffusionHead(TransformerDenoiser(3, cfg.future_horizon, 20, 1, cfg), cfg.future_horizon, 3, cfg.diffusion)
+    cond = torch.randn(4, 1, 20)
+    loss, x0 = head.loss(torch.randn(4, cfg.future_horizon, 3), cond)
+    assert x0.shape == (4, cfg.future_horizon, 3) and torch.isfinite(loss)
+    assert head.eval().sample(cond).shape == (4, cfg.future_horizon, 3)
+
+
+# --------------------------------------------------------------------------------------------- vision
+def test_positional_encoding_and_tokens():
+    pe = SparsePositionalEncoding(12, 800, 10000.0)
+    pos = pe(torch.tensor([[0, 0, 0], [1, -2, 3], [1000, 0, 0]]))
+    assert pos.shape == (3, 12)
+    # x uses dims 0..3: (sin, cos) pairs of (p + 400) / 10000 ** (2 * (i // 2) / 4).
+    p = 401.0
+    expected_x = torch.tensor([p, p, p / 100.0, p / 100.0])
+    torch.testing.assert_close(
+        pos[1, :4], torch.stack([expected_x[0].sin(), expected_x[1].cos(), expected_x[2].sin(), expected_x[3].cos()])
+    )
+    torch.testing.assert_close(pos[2], pe(torch.tensor([[399, 0, 0]]))[0])  # clamped to the range
+    coords = torch.tensor([[0, 0, 0, 0], [0, 32, 0, 0], [1, 0, 0, 0], [0, 64, 0, 0]], dtype=torch.int32)
+    x = SparseTensor.from_coords(coords, torch.arange(4.0)[:, None].repeat(1, 12), batch_size=2)
+    tokens, positions, padding = tokenize(x, 2, pe, trim=False)
+    assert tokens.shape == (2, 2, 12) and padding.tolist() == [[False, False], [False, True]]
+    assert tokens[0, :, 0].tolist() == [0.0, 1.0] and tokens[1, 0, 0] == 2.0  # per-sample order, cap of 2
+    with pytest.raises(ValueError, match="empty point cloud"):
+        tokenize(SparseTensor.from_coords(coords[:2], torch.zeros(2, 12), batch_size=2), 4, pe)
+
+
+def test_visual_encoder_output_and_token_trimming_is_exact():
+    torch.manual_seed(0)
+    enc = VisualEncoder(TINY.vision).eval()
+    batch = make_batch(TINY, n=2)
+    cloud = SparseTensor.from_coords(batch["cloud_coords"], batch["cloud_feats"], batch_size=2)
+    readout = enc(cloud)
+    assert readout.shape == (2, TINY.vision.readout.hidden_dim)
+    out = enc.backbone(cloud)
+    assert out.stride == 32 and out.num_channels == TINY.vision.encoder.output_dim
+    tokens, pos, pad = tokenize(out, enc.max_tokens, enc.position_encoding, trim=False)
+    torch.testing.assert_close(enc.transformer(tokens, pos, pad), readout, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="input_dim"):
+        enc.backbone(SparseTensor.from_coords(cloud.coords, torch.zeros(len(cloud), 6), batch_size=2))
+
+
+# ---------------------------------------------------------------------------------------- full policy
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_every_variant_builds_runs_and_its_loss_decreases_on_a_fixed_batch(variant):
+    torch.manual_seed(0)
+    cfg = policy_config(variant, size="tiny")
+    model = AdapTacPolicy(cfg)
+    batch = make_batch(cfg, n=4, seed=1)
+    opt = torch.optim.AdamW(model.optimizer_param_groups(), lr=2e-3)
+    for group in opt.param_groups:
+        group["lr"] = 2e-3  # the tactile encoder's 1e-5 is too slow for a handful of steps
+    losses = []
+    for _ in range(8):
+        torch.manual_seed(123)  # same noise, timesteps and dropout every step: a fixed objective
+        loss, metrics = model.compute_loss(batch, generator=torch.Generator().manual_seed(7))
+        assert torch.isfinite(loss) and "action_loss" in metrics
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0], losses
+    model.eval()
+    action, info = model.predict_action(batch, generator=torch.Generator().manual_seed(0))
+    assert action.shape == (4, cfg.action_head.horizon, 25) and torch.isfinite(action).all()
+    if cfg.fusion == "force_attention":
+        torch.testing.assert_close(info["attention"].sum(-1), torch.ones(4))
+    else:
+        assert info["attention"] is None
+    if cfg.force_target == "none":
+        assert info["predicted_force"] is None
+    else:
+        assert info["predicted_force"].shape == (4, cfg.force_horizon, 3)
+    if cfg.fusion == "contact_gating":
+        assert info["contact_probability"].shape == (4,)
+
+
+def test_policy_metrics_and_missing_inputs():
+    model = AdapTacPolicy(TINY)
+    batch = make_batch(TINY)
+    _, metrics = model.compute_loss(batch)
+    assert {"loss", "action_loss", "force_loss", "attention_tactile"} <= set(metrics)
+    for key, message in [("tactile", "tactile"), ("obs_net_force", "obs_net_force"), ("action", "action")]:
+        broken = {k: v for k, v in batch.items() if k != key}
+        with pytest.raises(KeyError, match=message):
+            model.compute_loss(broken)
+    with pytest.raises(ValueError, match="future_net_force must be"):
+        model.compute_loss({**batch, "future_net_force": batch["future_net_force"][:, :2]})
+    # Inference needs neither actions nor future forces.
+    obs = {k: v for k, v in batch.items() if k not in ("action", "future_net_force")}
+    model.eval()
+    action, info = model.predict_action(obs)
+    assert info["predicted_force"].shape == (3, TINY.force_head.future_horizon, 3)
+
+
+def test_guide_force_uses_the_prediction_only_where_the_variant_says_so():
+    torch.manual_seed(0)
+    batch = make_batch(TINY)
+    for variant, uses_prediction in [("ours", True), ("ours_wo_ffg_w_ofg", False), ("ours_wo_ffpg", False)]:
+        model = AdapTacPolicy(policy_config(variant, size="tiny")).eval()
+        a = model.predict_action(batch, generator=torch.Generator().manual_seed(0))[1]["attention"]
+        if model.force_head is not None:
+            with torch.no_grad():
+                model.force_head.denoiser.head.bias.add_(5.0)  # shift every predicted force
+        b = model.predict_action(batch, generator=torch.Generator().manual_seed(0))[1]["attention"]
+        assert ((a - b).abs().max() > 1e-4) == uses_prediction, variant
+
+
+def test_collate_checks_keys():
+    g = torch.Generator().manual_seed(0)
+    samples = [make_sample(TINY, g), make_sample(TINY, g)]
+    batch = collate(samples)
+    assert batch["batch_size"] == 2 and batch["cloud_coords"].shape[1] == 4
+    assert batch["tactile"].shape == (2, 120, 12) and batch["action"].shape == (2, TINY.action_head.horizon, 25)
+    del samples[1]["tactile"]
+    with pytest.raises(KeyError, match="tactile"):
+        collate(samples)
+    with pytest.raises(ValueError, match="empty"):
+        collate([])
+
+
+# -------------------------------------------------------------------------------------------------- EMA
+def test_ema_schedule_and_batchnorm_handling():
+    cfg = EMAConfig()
+    assert ema_decay(0, cfg) == 0.0 and ema_decay(1, cfg) == 0.0
+    assert ema_decay(2, cfg) == pytest.approx(1 - 2**-0.75)
+    assert ema_decay(10**9, cfg) == cfg.max_decay
+    model = torch.nn.Sequential(torch.nn.Linear(3, 3), torch.nn.BatchNorm1d(3))
+    ema = EMA(model, cfg)
+    start = model[0].weight.detach().clone()
+    for _ in range(3):
+        with torch.no_grad():
+            model[0].weight.add_(1.0)
+            model[1].weight.add_(1.0)
+        model(torch.randn(8, 3))  # moves the BN running statistics
+        ema.update(model)
+    # Linear weight: copy at the first two updates, then averaged (lags behind the model).
+    lagged = ema.module[0].weight
+    assert bool((lagged < model[0].weight).all()) and bool((lagged > start + 2.0 - 1e-6).all())
+    torch.testing.assert_close(ema.module[1].weight, model[1].weight)  # BN affine copied
+    torch.testing.assert_close(ema.module[1].running_mean, model[1].running_mean)  # buffers follow
+    assert ema.step == 3
+
+
+def test_full_size_ours_trains_and_predicts_on_a_small_batch():
+    """The released widths wire up end to end (15360 -> 512 reducer, 33-value guide, 512 condition, 25-D actions)."""
+    torch.manual_seed(0)
+    cfg = policy_config("ours")
+    model = AdapTacPolicy(cfg)
+    batch = make_batch(cfg, n=2)
+    loss, metrics = model.compute_loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and model.fusion.force_proj.in_features == 3 * (1 + cfg.force_head.future_horizon)
+    model.eval()
+    action, info = model.predict_action(batch)
+    assert action.shape == (2, 20, 25) and info["attention"].shape == (2, 2)
+    assert info["predicted_force"].shape == (2, cfg.force_head.future_horizon, 3)
+
+
+def test_latency_benchmark_quick_run(tmp_path, monkeypatch):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "policy_latency.py"
+    spec = importlib.util.spec_from_file_location("policy_latency", path)
+    bench = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "policy_latency", bench)  # dataclasses look their module up there
+    spec.loader.exec_module(bench)
+    out = tmp_path / "latency.json"
+    report = bench.main(["--quick", "--voxels", "3000", "--repeats", "1", "--json", str(out)])
+    assert report["voxels"] == 3000 and out.is_file()
+    assert {"sparse encoder (ResNet14)", "predict_action (full step)"} <= set(report["timings_ms"])
+    coords, _ = bench.synthetic_cloud(5000)
+    assert len(coords) == 5000 and len(torch.unique(coords, dim=0)) == 5000
