@@ -9,13 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
-EXIT_USAGE = 2
-EXIT_FAILED = 1
-
-
-def _fail(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return EXIT_FAILED
+from adaptac_collect.cli_common import EXIT_FAILED, EXIT_USAGE, fail, progress_printer
 
 
 # ---- record -------------------------------------------------------------------------------------------------------
@@ -33,26 +27,6 @@ def _record_config(args):
     return config
 
 
-def _progress_printer(quiet: bool):
-    def show(recorder) -> None:
-        if quiet:
-            return
-        parts = []
-        for topic, c in sorted(recorder.snapshot().items()):
-            if topic.endswith("/calibration") or c.written == 0 and c.received == 0:
-                continue
-            short = topic.rsplit("/", 2)[-2] + "/" + topic.rsplit("/", 1)[-1] if topic.count("/") > 1 else topic[1:]
-            drops = c.dropped + c.device_dropped()
-            parts.append(f"{short} {c.written}" + (f" (-{drops})" if drops else ""))
-        line = f"[{recorder.elapsed_s:6.1f} s] " + "  ".join(parts)
-        if sys.stdout.isatty():
-            print("\r" + line, end="", flush=True)  # one live line on a terminal
-        else:
-            print(line, flush=True)  # one line per update in logs
-
-    return show
-
-
 def cmd_record(args) -> int:
     from adaptac_collect.config_io import ConfigError
     from adaptac_collect.episode_reader import Episode
@@ -68,7 +42,7 @@ def cmd_record(args) -> int:
         config = _record_config(args)
         rig, controller = build_recording_rig(args.rig, config, replay_source=args.source)
     except (ConfigError, FileNotFoundError, ValueError, DeviceError, EpisodeError) as exc:
-        return _fail(str(exc))
+        return fail(str(exc))
     from adaptac_collect.rigs import episode_path_for, new_episode_info
 
     info = new_episode_info(args.task, args.operator, rig)
@@ -87,15 +61,15 @@ def cmd_record(args) -> int:
                             static_transforms=rig.static_transforms)
     except EpisodeExistsError as exc:
         rig.close()
-        return _fail(str(exc))
+        return fail(str(exc))
     duration = math.inf if args.duration <= 0 else args.duration
     if not args.quiet:
         print(f"recording {path} on the {rig.name} rig" + (f" for {args.duration:g} s" if math.isfinite(duration)
                                                             else " until Ctrl-C"))
     try:
-        episode_path = recorder.run(duration, progress=_progress_printer(args.quiet), stop_event=stop)
+        episode_path = recorder.run(duration, progress=progress_printer(args.quiet), stop_event=stop)
     except (RuntimeError, DeviceError) as exc:
-        return _fail(str(exc))
+        return fail(str(exc))
     finally:
         rig.close()
     if not args.quiet and sys.stdout.isatty():
@@ -129,7 +103,7 @@ def cmd_repair(args) -> int:
     try:
         report = repair(args.episode, args.out, delete_source=args.delete_original)
     except (EpisodeError, EpisodeExistsError) as exc:
-        return _fail(str(exc))
+        return fail(str(exc))
     span = (report.last_ns - report.first_ns) / 1e9 if report.messages else 0.0
     print(f"repaired {report.source} -> {report.output}")
     print(f"  {report.messages} messages over {span:.2f} s kept from {report.chunks_kept} chunks; "

@@ -17,7 +17,8 @@ class Command:
     tcp_target: np.ndarray | None  # (7,) x, y, z, qw, qx, qy, qz in the base frame
     hand_q: np.ndarray | None  # (16,) joint targets, joint-name order
     source: str = "scripted"  # written into /action
-    extra_messages: list = field(default_factory=list)  # (topic, protobuf message) logged with the command
+    # (topic, protobuf message[, log_ns, publish_ns]) logged with the command; without stamps, at the control tick
+    extra_messages: list = field(default_factory=list)
 
 
 class Controller(abc.ABC):

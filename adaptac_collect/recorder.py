@@ -231,8 +231,12 @@ class Recorder:
             counters[schema.TOPIC_ACTION].received += 1
             action = codec.action_message(codec.action_vector(command.tcp_target, command.hand_q), now, command.source)
             self._enqueue(schema.TOPIC_ACTION, action, now, now, counters[schema.TOPIC_ACTION])
-        for topic, message in command.extra_messages:
-            self._enqueue(topic, message, now, now, self._counters(topic))
+        for extra in command.extra_messages:
+            # (topic, message) is logged at this tick; (topic, message, log_ns, publish_ns) keeps its own stamps,
+            # e.g. an operator frame logged at its capture time.
+            topic, message = extra[0], extra[1]
+            log_ns, publish_ns = (extra[2], extra[3]) if len(extra) == 4 else (now, now)
+            self._enqueue(topic, message, log_ns, publish_ns, self._counters(topic))
 
     # ---- message builders for device samples -------------------------------------------------------------------
     @staticmethod

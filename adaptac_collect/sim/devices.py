@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import collections
-import threading
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -14,7 +12,6 @@ from adaptac_collect.devices.base import (
     Camera,
     CameraIntrinsics,
     DeviceDisconnected,
-    DeviceTimeout,
     Hand,
     HandState,
     RGBDFrame,
@@ -22,62 +19,13 @@ from adaptac_collect.devices.base import (
     TactileSensor,
 )
 
+from adaptac_collect.devices.sample_buffer import SampleBuffer
+
+_TIMEOUT_HINT = "in lockstep mode call rig.advance() first; in threaded mode call rig.start()"
+_CLOSED_REASON = "the simulated rig was closed; create a new SimRig"
+
 if TYPE_CHECKING:
     from adaptac_collect.sim.rig import SimRig
-
-
-class SampleBuffer:
-    """Bounded FIFO of pending samples: a full buffer drops its oldest sample and counts it."""
-
-    def __init__(self, capacity: int, device_name: str):
-        if capacity < 1:
-            raise ValueError(f"{device_name}: buffer capacity must be at least 1, got {capacity}")
-        self._items: collections.deque = collections.deque()
-        self._capacity = capacity
-        self._name = device_name
-        self._cond = threading.Condition()
-        self._closed = False
-        self._close_reason = "the simulated rig was closed; create a new SimRig"
-        self.dropped = 0
-        self.published = 0
-
-    def put(self, sample) -> None:
-        with self._cond:
-            if self._closed:
-                return
-            if len(self._items) >= self._capacity:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(sample)
-            self.published += 1
-            self._cond.notify_all()
-
-    def get(self, timeout_s: float):
-        with self._cond:
-            if not self._closed and not self._items and timeout_s > 0:
-                self._cond.wait_for(lambda: self._items or self._closed, timeout=timeout_s)
-            if self._closed:
-                raise DeviceDisconnected(f"sim {self._name}: {self._close_reason}")
-            if not self._items:
-                raise DeviceTimeout(f"sim {self._name}: no sample within {timeout_s:.3f} s (in lockstep mode call "
-                                    "rig.advance() first; in threaded mode call rig.start())")
-            return self._items.popleft()
-
-    def pending(self) -> int:
-        with self._cond:
-            return len(self._items)
-
-    def close(self, reason: str | None = None) -> None:
-        with self._cond:
-            if reason and not self._closed:
-                self._close_reason = reason
-            self._closed = True
-            self._items.clear()
-            self._cond.notify_all()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
 
 
 class _SimDevice:
@@ -113,7 +61,7 @@ class SimCamera(_SimDevice, Camera):
         self.name = name
         self._intrinsics = intrinsics
         self._base_from_camera = base_from_camera
-        self._buffer = SampleBuffer(capacity, f"camera {name!r}")
+        self._buffer = SampleBuffer(capacity, f"sim camera {name!r}", _TIMEOUT_HINT, _CLOSED_REASON)
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -133,7 +81,7 @@ class SimTactile(_SimDevice, TactileSensor):
 
     def __init__(self, rig: "SimRig", capacity: int):
         self._rig = rig
-        self._buffer = SampleBuffer(capacity, "tactile")
+        self._buffer = SampleBuffer(capacity, "sim tactile", _TIMEOUT_HINT, _CLOSED_REASON)
 
     def read(self, timeout_s: float) -> TactileFrame:
         return self._buffer.get(timeout_s)
@@ -145,7 +93,7 @@ class SimHand(_SimDevice, Hand):
     def __init__(self, rig: "SimRig", joint_names: tuple[str, ...], capacity: int):
         self._rig = rig
         self._joint_names = joint_names
-        self._buffer = SampleBuffer(capacity, "hand")
+        self._buffer = SampleBuffer(capacity, "sim hand", _TIMEOUT_HINT, _CLOSED_REASON)
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -165,7 +113,7 @@ class SimArm(_SimDevice, Arm):
 
     def __init__(self, rig: "SimRig", capacity: int):
         self._rig = rig
-        self._buffer = SampleBuffer(capacity, "arm")
+        self._buffer = SampleBuffer(capacity, "sim arm", _TIMEOUT_HINT, _CLOSED_REASON)
 
     def read_state(self, timeout_s: float) -> ArmState:
         return self._buffer.get(timeout_s)

@@ -1,0 +1,337 @@
+"""`adaptac-collect teleop | retarget | retarget-keypoints`: the retarget package driving and filling episodes.
+
+Only parsing and printing here; the work is in `adaptac_collect.teleop`. Heavy imports (MuJoCo, MediaPipe) happen
+inside the commands, so `adaptac-collect --help` stays fast.
+"""
+
+from __future__ import annotations
+
+from adaptac_collect.cli_common import fail
+
+import math
+import signal
+import sys
+import threading
+from pathlib import Path
+
+RETARGET_METHODS = ("dexpilot", "vector", "position")
+HAND_SIDES = ("right", "left")
+CONFIG_SECTIONS_TELEOP = ("sim", "recorder", "teleop")
+CONFIG_SECTIONS_OFFLINE = ("teleop",)
+DEFAULT_OFFLINE_TASK = "retarget"
+
+
+def _parse_source(text: str):
+    """A camera id (an integer that is not an existing file) or a video path."""
+    if text.isdigit() and not Path(text).exists():
+        return int(text)
+    return text
+
+
+def _load_sections(path: str | None, overrides: list[str] | None, allowed: tuple[str, ...]) -> dict:
+    from adaptac_collect import config_io
+
+    data = config_io.load_file(path) if path else {}
+    data = config_io.apply_overrides(data, overrides or [])
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise config_io.ConfigError(f"unknown config section(s) {unknown}; valid sections are {list(allowed)}")
+    return data
+
+
+def _teleop_config(data: dict, side: str | None, method: str | None, model_path: str | None,
+                   max_frames: int | None):
+    """TeleopConfig from the file's `teleop` section; command-line options override it."""
+    import dataclasses
+
+    from adaptac_collect import config_io
+    from adaptac_collect.teleop import TeleopConfig
+
+    config = config_io.from_dict(TeleopConfig, data.get("teleop") or {}, "teleop")
+    if side:  # tracker and retargeter together
+        config = config.with_side(side)
+    if method:
+        config = config.with_method(method)
+    if model_path:
+        mediapipe = dataclasses.replace(config.tracker.mediapipe, model_path=model_path)
+        config = dataclasses.replace(config, tracker=dataclasses.replace(config.tracker, mediapipe=mediapipe))
+    if max_frames is not None:
+        config = dataclasses.replace(config, source=dataclasses.replace(config.source, max_frames=max_frames))
+    return config
+
+
+def _open_video(source):
+    from retarget.trackers import VideoSource
+
+    return VideoSource(source)
+
+
+def _make_tracker(config):
+    from retarget.trackers import make_tracker
+
+    return make_tracker(config.tracker)
+
+
+# ---- teleop -------------------------------------------------------------------------------------------------------
+def cmd_teleop(args) -> int:
+    from adaptac_collect import schema
+    from adaptac_collect.cli_common import progress_printer
+    from adaptac_collect.config_io import ConfigError
+    from adaptac_collect.teleop import OPERATOR_CAMERA_NAME
+
+    if args.max_frames is not None and args.max_frames < 1:
+        return fail(f"--max-frames must be at least 1, got {args.max_frames}")
+    try:
+        data = _load_sections(args.config, args.set, CONFIG_SECTIONS_TELEOP)
+        config = _teleop_config(data, args.hand, args.method, args.model, args.max_frames)
+        from adaptac_collect import config_io
+        from adaptac_collect.recorder import RecorderConfig
+        from adaptac_collect.sim import SimRigConfig
+
+        sim_config = config_io.from_dict(SimRigConfig, {**(data.get("sim") or {}), "hand_side": config.side}, "sim")
+        recorder_config = config_io.from_dict(RecorderConfig, data.get("recorder") or {}, "recorder")
+    except (ConfigError, ValueError, TypeError) as exc:
+        return fail(str(exc))
+    source_arg = _parse_source(args.source)
+    try:
+        video = _open_video(source_arg)
+    except (FileNotFoundError, ValueError) as exc:
+        if isinstance(source_arg, int):
+            return fail(f"cannot open camera {source_arg}: no camera with that id, or it is in use (Linux: "
+                         "`ls /dev/video*` lists them); --source takes a camera id or a video file")
+        return fail(str(exc))
+    try:
+        tracker = _make_tracker(config)
+    except (FileNotFoundError, RuntimeError, ImportError) as exc:
+        video.close()
+        return fail(str(exc))
+
+    from adaptac_collect.episode_reader import Episode
+    from adaptac_collect.episode_summary import format_summary, summarize
+    from adaptac_collect.episode_writer import EpisodeExistsError
+    from adaptac_collect.recorder import Recorder
+    from adaptac_collect.rigs import build_sim_rig, camera_calibration, episode_path_for, new_episode_info
+    from adaptac_collect.teleop import TeleopController, TrackedOperatorSource
+
+    stop = threading.Event()
+    source = TrackedOperatorSource(video, tracker, config.source, base_from_camera=config.wrist_to_arm.base_from_camera,
+                                   on_end=stop.set)
+    try:
+        rig = build_sim_rig(sim_config)
+    except Exception as exc:  # noqa: BLE001 - e.g. no EGL: say so and release the video and the tracker
+        source.close()
+        return fail(f"cannot build the sim rig: {exc}")
+    camera = source.camera
+    rig.devices.cameras[OPERATOR_CAMERA_NAME] = camera
+    rig.devices.operator_camera = OPERATOR_CAMERA_NAME
+    rig.calibration[f"camera/{OPERATOR_CAMERA_NAME}"] = camera_calibration(OPERATOR_CAMERA_NAME, camera)
+    rig.static_transforms.append((schema.FRAME_BASE, schema.camera_frame(OPERATOR_CAMERA_NAME),
+                                  camera.extrinsics_base_from_camera))
+    rig.robot.update({"teleop_source": str(source_arg), "retarget_method": config.retarget.mode,
+                      "tracker": config.tracker.backend})
+    controller = TeleopController(source, rig.handle.tcp_pose, config)
+    info = new_episode_info(args.task, args.operator, rig)
+    path = Path(args.output) if args.output else episode_path_for(args.out, args.task, info)
+
+    def on_signal(signum, _frame):
+        stop.set()
+        signal.signal(signum, signal.SIG_DFL)  # a second signal stops at once; repair recovers the file
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        recorder = Recorder(path, info, rig.devices, controller, recorder_config, calibration=rig.calibration,
+                            robot=rig.robot, hand_model_urdf=rig.hand_model_urdf,
+                            static_transforms=rig.static_transforms)
+    except (EpisodeExistsError, ValueError) as exc:
+        source.close()
+        rig.close()
+        return fail(str(exc))
+    duration = math.inf if args.duration <= 0 else args.duration
+    what = f"camera {source_arg}" if isinstance(source_arg, int) else f"video {source_arg} ({video.fps:g} fps)"
+    if not args.quiet:
+        until = f"for {args.duration:g} s" if math.isfinite(duration) else "until Ctrl-C"
+        if not isinstance(source_arg, int):
+            until += " or the end of the video"
+        print(f"teleoperating the sim rig from {what} ({config.side} hand, {config.retarget.mode}); recording {path} "
+              f"{until}", flush=True)
+    try:
+        episode_path = recorder.run(duration, progress=progress_printer(args.quiet), stop_event=stop)
+    except RuntimeError as exc:
+        return fail(str(exc))
+    finally:
+        source.close()
+        rig.close()
+    if not args.quiet and sys.stdout.isatty():
+        print()
+    stats = controller.stats
+    print(f"operator: {stats.frames} frames from {what}, {source.late_frames} skipped late; "
+          f"{stats.followed_frames + stats.held_frames} retargeted (the newest each control tick): "
+          f"{stats.followed_frames} followed, {stats.held_frames} held {dict(sorted(stats.held_reasons.items()))}; "
+          f"{stats.commands} commands" + (f"; {source.end_reason}" if source.ended.is_set() and source.end_reason
+                                           and source.end_reason != "closed" else ""))
+    if source.error is not None:
+        print(f"warning: the tracker stopped early: {source.error!r}", file=sys.stderr)
+    if stats.frames and not stats.followed_frames:
+        print(f"warning: no operator frame could be followed: is a {config.side} hand visible (use --hand to pick the "
+              "side)?", file=sys.stderr)
+    with Episode(episode_path) as episode:
+        print(format_summary(summarize(episode)))
+    return 0
+
+
+# ---- retarget VIDEO -----------------------------------------------------------------------------------------------
+def cmd_retarget(args) -> int:
+    from adaptac_collect.config_io import ConfigError
+    from adaptac_collect.episode_reader import Episode
+    from adaptac_collect.episode_summary import format_summary, summarize
+    from adaptac_collect.episode_writer import EPISODE_SUFFIX, EpisodeExistsError
+
+    if args.max_frames is not None and args.max_frames < 1:
+        return fail(f"--max-frames must be at least 1, got {args.max_frames}")
+    try:
+        data = _load_sections(args.config, args.set, CONFIG_SECTIONS_OFFLINE)
+        config = _teleop_config(data, args.hand, args.method, args.model, None)
+    except (ConfigError, ValueError, TypeError) as exc:
+        return fail(str(exc))
+    try:
+        video = _open_video(args.video)
+    except (FileNotFoundError, ValueError) as exc:
+        return fail(str(exc))
+    out = Path(args.out)
+    path = out if out.suffix == EPISODE_SUFFIX else out / f"{Path(args.video).stem}{EPISODE_SUFFIX}"
+    try:
+        tracker = _make_tracker(config)
+    except (FileNotFoundError, RuntimeError, ImportError) as exc:
+        video.close()
+        return fail(str(exc))
+
+    from tqdm import tqdm
+
+    from adaptac_collect.teleop import retarget_video
+
+    total = video.frame_count
+    if args.max_frames is not None:
+        total = min(total, args.max_frames) if total else args.max_frames
+    solver = "online" if args.online else "batch"
+    try:
+        with tqdm(total=total, unit="frame", desc=f"tracking + {solver} {config.retarget.mode}",
+                  disable=args.quiet) as bar:
+            result = retarget_video(video, path, config, tracker=tracker, online=args.online,
+                                    max_frames=args.max_frames, task=args.task, operator=args.operator,
+                                    progress=bar.update)
+    except (EpisodeExistsError, ValueError) as exc:
+        return fail(str(exc))
+    except KeyboardInterrupt:
+        return fail("interrupted; no episode was written")
+    finally:
+        tracker.close()
+        video.close()
+    print(f"retargeted {result.frames} frames of {args.video} ({config.retarget.mode}, {solver}): "
+          f"{result.tracked_frames} tracked, {result.held_frames} held; mean cost {result.mean_cost:.4g}; "
+          f"tracking {result.track_seconds:.1f} s, retargeting {result.retarget_seconds:.2f} s")
+    with Episode(result.path) as episode:
+        print(format_summary(summarize(episode)))
+    return 0
+
+
+# ---- retarget-keypoints -------------------------------------------------------------------------------------------
+def cmd_retarget_keypoints(args) -> int:
+    import numpy as np
+
+    from retarget.config import RetargetConfig
+    from retarget.keypoints_io import load_keypoints
+
+    from adaptac_collect.teleop import retarget_keypoints
+
+    try:
+        keypoints = load_keypoints(args.keypoints)
+    except (FileNotFoundError, ValueError) as exc:
+        return fail(str(exc))
+    out = Path(args.out)
+    if out.suffix.lower() != ".npy":
+        return fail(f"--out {out}: the joint angles are written as a .npy file; give a path ending in .npy")
+    if out.parent and not out.parent.is_dir():
+        return fail(f"--out {out}: folder {out.parent} does not exist")
+    config = RetargetConfig(side=args.hand, mode=args.method)
+    tracked = np.isfinite(keypoints).all(axis=(1, 2))
+    result = retarget_keypoints(keypoints, config, online=args.online, tracked=tracked)
+    np.save(out, result.qpos)
+    solver = "online (warm start, as teleoperation)" if args.online else "batch"
+    solved = ~result.held
+    mean_cost = float(np.mean(result.cost[solved])) if solved.any() else math.nan
+    print(f"retargeted {len(keypoints)} frames of {args.keypoints} ({args.method}, {solver}, {args.hand} hand) in "
+          f"{result.seconds:.2f} s: {int(result.held.sum())} held, mean cost {mean_cost:.4g}")
+    print(f"wrote {out}: {result.qpos.shape} joint angles (rad), columns in joint order "
+          f"{', '.join(repr(n) for n in result.joint_names)}")
+    return 0
+
+
+# ---- parser -------------------------------------------------------------------------------------------------------
+def register(sub) -> None:
+    teleop = sub.add_parser(
+        "teleop", help="teleoperate the sim rig from a hand video or a live camera and record an episode",
+        description="Track the operator's hand (MediaPipe), retarget it to the LEAP hand (SeqRetargeter) and map the "
+                    "wrist to the arm (WristToArm, clutch engages on the first tracked frame), driving the sim rig "
+                    "while recording an episode with /operator/hand, /hand/command, /arm/command, /action, "
+                    "/retarget/diagnostics, /camera/operator/color and the sim's own streams.")
+    teleop.add_argument("--rig", choices=("sim",), default="sim", help="the rig to drive (sim: MuJoCo)")
+    teleop.add_argument("--source", required=True, metavar="VIDEO|CAMERA_ID",
+                        help="a video file (played at its own fps; the recording stops at its end) or a camera id "
+                             "(e.g. 0) for a live camera")
+    teleop.add_argument("--hand", choices=HAND_SIDES, help="operator (and robot) hand side (default from config: right)")
+    teleop.add_argument("--method", choices=RETARGET_METHODS, default=None,
+                        help="retargeting cost (default from config: dexpilot)")
+    teleop.add_argument("--duration", type=float, default=0.0,
+                        help="seconds to record; 0 (default) = until the video ends or Ctrl-C")
+    teleop.add_argument("--task", default="teleop", help="task name (also the sub-folder of --out)")
+    teleop.add_argument("--operator", default="unknown", help="who demonstrates")
+    teleop.add_argument("--out", default="episodes", help="dataset root directory (default: ./episodes)")
+    teleop.add_argument("--output", help="exact episode path (overrides --out naming)")
+    teleop.add_argument("--max-frames", type=int, help="use only the first N frames of the video")
+    teleop.add_argument("--model", help="MediaPipe hand_landmarker.task (default: $ADAPTAC_HAND_LANDMARKER, else "
+                        "~/.cache/adaptac/hand_landmarker.task)")
+    teleop.add_argument("--config", help="YAML/TOML file with sections sim, recorder, teleop "
+                        "(teleop: see adaptac_collect/teleop.py TeleopConfig)")
+    teleop.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set teleop.wrist_to_arm.position_scale=1.5 (repeatable)")
+    teleop.add_argument("--quiet", action="store_true", help="no progress line")
+    teleop.set_defaults(func=cmd_teleop)
+
+    retarget = sub.add_parser(
+        "retarget", help="track and retarget a hand video offline into an episode",
+        description="Track the hand in every frame of VIDEO and retarget it to the LEAP hand; write an episode "
+                    "(rig 'offline') with /camera/operator/color, /operator/hand, /hand/command and "
+                    "/retarget/diagnostics on the video's timeline, the hand model attached.")
+    retarget.add_argument("video", metavar="VIDEO", help="video file (anything OpenCV decodes, e.g. .mp4)")
+    retarget.add_argument("--hand", choices=HAND_SIDES, help="hand side to track and retarget (default from config: "
+                          "right)")
+    retarget.add_argument("--out", required=True, metavar="EPISODE",
+                          help="episode path (.mcap), or a folder (the episode is named after the video)")
+    retarget.add_argument("--method", choices=RETARGET_METHODS, default=None,
+                          help="retargeting cost (default from config: dexpilot)")
+    retarget.add_argument("--online", action="store_true",
+                          help="solve frame by frame with warm start, as teleoperation does (default: batch solver)")
+    retarget.add_argument("--max-frames", type=int, help="retarget only the first N frames")
+    retarget.add_argument("--task", default=DEFAULT_OFFLINE_TASK, help="task name stored in the episode")
+    retarget.add_argument("--operator", default="unknown", help="who is in the video")
+    retarget.add_argument("--model", help="MediaPipe hand_landmarker.task (default: $ADAPTAC_HAND_LANDMARKER, else "
+                          "~/.cache/adaptac/hand_landmarker.task)")
+    retarget.add_argument("--config", help="YAML/TOML file with a teleop section (TeleopConfig)")
+    retarget.add_argument("--set", action="append", metavar="KEY=VALUE",
+                          help="override a config value, e.g. --set teleop.retarget.low_pass_alpha=0.5")
+    retarget.add_argument("--quiet", action="store_true", help="no progress bar")
+    retarget.set_defaults(func=cmd_retarget)
+
+    keypoints = sub.add_parser(
+        "retarget-keypoints", help="retarget a (T, 21, 3) keypoint file to (T, 16) LEAP joint angles",
+        description="Keypoints in the MANO wrist frame (metres, MediaPipe order; .npy, .npz or a pickled list such "
+                    "as dex-retargeting's human_joint_right.pkl) -> a (T, 16) .npy of joint angles (rad), columns "
+                    "in joint order '0'..'15'. NaN / None frames hold the previous solution.")
+    keypoints.add_argument("keypoints", metavar="KEYPOINTS", help="keypoint file (.npy, .npz, .pkl)")
+    keypoints.add_argument("--hand", choices=HAND_SIDES, default="right", help="hand side of the keypoints")
+    keypoints.add_argument("--method", choices=RETARGET_METHODS, default="dexpilot", help="retargeting cost")
+    keypoints.add_argument("--online", action="store_true",
+                           help="solve frame by frame with warm start, exactly as teleoperation (default: batch)")
+    keypoints.add_argument("--out", required=True, metavar="Q.npy", help="output .npy path")
+    keypoints.set_defaults(func=cmd_retarget_keypoints)
