@@ -49,6 +49,29 @@ def test_tip_sites_match_hand_model_fk(side):
     assert rig.hand.joint_names == JOINT_NAMES
 
 
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_rig_fingertips_match_the_published_urdf(shared_dir, side):
+    """The rig's tip sites against FK of ../shared/data/leap_hand/leap_hand_<side>.urdf directly (not via our model)."""
+    pk = pytest.importorskip("pytorch_kinematics")
+    import torch
+
+    urdf = (shared_dir / "data" / "leap_hand" / f"leap_hand_{side}.urdf").read_bytes()
+    chain = pk.build_chain_from_urdf(urdf).to(dtype=torch.float64)
+    order = [JOINT_NAMES.index(name) for name in chain.get_joint_parameter_names()]
+    rig = SimRig(SimRigConfig(hand_side=side, camera_enabled=False))
+    m, d = rig.model, rig.data
+    q = np.random.default_rng(11).uniform(rig.hand_model.lower, rig.hand_model.upper, size=(64, 16))
+    frames = chain.forward_kinematics(torch.as_tensor(q[:, order]))
+    for k in range(len(q)):
+        d.qpos[rig.index.hand_qpos] = q[k]
+        mujoco.mj_kinematics(m, d)
+        base = rig.hand_base_pose_matrix()
+        for finger in FINGERS:
+            tip_in_base = frames[FINGERTIP_LINKS[finger]].get_matrix()[k].numpy()
+            expected = (base @ tip_in_base)[:3, 3]
+            assert np.abs(d.site_xpos[rig.index.tip_sites[finger]] - expected).max() < 1e-3, (side, finger, k)
+
+
 def test_pressing_one_fingertip_on_the_table():
     rig = SimRig(NO_CAMERA)
     # index reaching down with its distal segment about level; the other fingers bent back out of the way
