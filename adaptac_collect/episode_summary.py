@@ -31,6 +31,7 @@ class EpisodeSummary:
     topics: dict[str, TopicSummary] = field(default_factory=dict)
     total_dropped: int = 0
     disconnected: list[str] = field(default_factory=list)
+    errors: dict[str, str] = field(default_factory=dict)  # topic -> "N (last error)": failed commands
     inter_stream_skew_ms: float = 0.0  # spread of stamp skews across streams (sensor streams only)
     complete: bool = True  # has the end record of a clean stop
 
@@ -63,6 +64,8 @@ def summarize(episode: Episode, alignment_rate_hz: float = SUMMARY_ALIGNMENT_RAT
             drops[stream.topic] = stream.dropped + stream.device_dropped
             if stream.disconnected:
                 summary.disconnected.append(stream.topic)
+            if stream.errors:
+                summary.errors[stream.topic] = f"{stream.errors} ({stream.last_error})"
     sensor_topics = [t for t in topics if t.startswith(_SENSOR_PREFIXES) and not t.endswith("/calibration")]
     align_max: dict[str, int] = dict.fromkeys(sensor_topics, 0)
     if sensor_topics:
@@ -111,4 +114,6 @@ def format_summary(summary: EpisodeSummary) -> str:
     ]
     if summary.disconnected:
         lines.append(f"DISCONNECTED during recording: {', '.join(summary.disconnected)}")
+    for topic, error in summary.errors.items():
+        lines.append(f"ERRORS on {topic}: {error}")
     return "\n".join(lines)

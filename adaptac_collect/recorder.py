@@ -86,6 +86,8 @@ class StreamCounters:
     dropped: int = 0
     timeouts: int = 0
     nan_samples: int = 0
+    errors: int = 0
+    last_error: str = ""
     disconnected: bool = False
     max_queue_depth: int = 0
     device: object = None
@@ -93,8 +95,17 @@ class StreamCounters:
     window_count: int = 0
     rate_hz: float = 0.0
 
+    dropped_before_start: int = 0  # the device's count when this recording started (it may have run before)
+
+    def device_total_dropped(self) -> int:
+        if self.device is None:
+            return 0
+        counter = getattr(self.device, "dropped_samples", None)
+        return int(counter() if callable(counter) else getattr(self.device, "dropped", 0) or 0)
+
     def device_dropped(self) -> int:
-        return int(getattr(self.device, "dropped", 0) or 0)
+        """Samples the device lost during this recording."""
+        return max(0, self.device_total_dropped() - self.dropped_before_start)
 
 
 class Recorder:
@@ -157,7 +168,11 @@ class Recorder:
                 return
             counters.received += 1
             for out_topic, message in to_messages(sample, counters):
-                self._enqueue(out_topic, message, sample.host_time_ns, sample.device_time_ns, counters)
+                # A derived message (/tf from an arm state) is counted, and dropped, on its own stream.
+                out_counters = counters if out_topic == topic else self._counters(out_topic)
+                if out_counters is not counters:
+                    out_counters.received += 1
+                self._enqueue(out_topic, message, sample.host_time_ns, sample.device_time_ns, out_counters)
 
     def _camera_loop(self, name: str, camera: Camera) -> None:
         counters = self._counters(schema.camera_color_topic(name), camera)
@@ -206,7 +221,11 @@ class Recorder:
         next_tick = time.monotonic()
         while not self._stop.is_set():
             now = clock.now_ns()
-            command: Command | None = self.controller.step(now)
+            try:
+                command: Command | None = self.controller.step(now)
+            except Exception as exc:  # noqa: BLE001 - a failing controller must not end the recording silently
+                self._note_error(counters[schema.TOPIC_ACTION], f"controller failed: {exc!r}")
+                command = None
             if command is not None:
                 self._send(command, now, hand_names, counters)
             next_tick += period
@@ -216,27 +235,53 @@ class Recorder:
             else:
                 next_tick = time.monotonic()  # fell behind: don't try to catch up with a burst
 
+    @staticmethod
+    def _note_error(counters: StreamCounters, message: str) -> None:
+        counters.errors += 1
+        counters.last_error = message[:500]
+
+    def _command(self, send, target: np.ndarray, counters: StreamCounters) -> np.ndarray | None:
+        """Send one command; returns what the device actually applied (after its clamps), None if it failed."""
+        if counters.disconnected:
+            return None
+        try:
+            applied = send(target)
+        except DeviceDisconnected as exc:
+            counters.disconnected = True
+            self._note_error(counters, str(exc))
+            return None
+        except Exception as exc:  # noqa: BLE001 - a fault (e-stop, bad target) is recorded; the loop goes on
+            self._note_error(counters, str(exc))
+            return None
+        counters.received += 1
+        return np.asarray(target if applied is None else applied, dtype=float)
+
     def _send(self, command: Command, now: int, hand_names, counters) -> None:
+        hand_q = tcp = None
         if command.hand_q is not None and self.devices.hand is not None:
-            self.devices.hand.command(command.hand_q)
-            counters[schema.TOPIC_HAND_COMMAND].received += 1
-            self._enqueue(schema.TOPIC_HAND_COMMAND, codec.joint_message(hand_names, now, command.hand_q), now, now,
-                          counters[schema.TOPIC_HAND_COMMAND])
+            hand_counters = counters[schema.TOPIC_HAND_COMMAND]
+            hand_q = self._command(self.devices.hand.command, command.hand_q, hand_counters)
+            if hand_q is not None:
+                self._enqueue(schema.TOPIC_HAND_COMMAND, codec.joint_message(hand_names, now, hand_q), now, now,
+                              hand_counters)
         if command.tcp_target is not None and self.devices.arm is not None:
-            self.devices.arm.command_tcp(command.tcp_target)
-            counters[schema.TOPIC_ARM_COMMAND].received += 1
-            self._enqueue(schema.TOPIC_ARM_COMMAND, codec.arm_command_message(command.tcp_target, now), now, now,
-                          counters[schema.TOPIC_ARM_COMMAND])
-        if command.tcp_target is not None and command.hand_q is not None:
+            arm_counters = counters[schema.TOPIC_ARM_COMMAND]
+            tcp = self._command(self.devices.arm.command_tcp, command.tcp_target, arm_counters)
+            if tcp is not None:
+                self._enqueue(schema.TOPIC_ARM_COMMAND, codec.arm_command_message(tcp, now), now, now, arm_counters)
+        if tcp is not None and hand_q is not None:
+            # The action actually commanded: after the devices' clamps and rate limits.
             counters[schema.TOPIC_ACTION].received += 1
-            action = codec.action_message(codec.action_vector(command.tcp_target, command.hand_q), now, command.source)
+            action = codec.action_message(codec.action_vector(tcp, hand_q), now, command.source)
             self._enqueue(schema.TOPIC_ACTION, action, now, now, counters[schema.TOPIC_ACTION])
         for extra in command.extra_messages:
             # (topic, message) is logged at this tick; (topic, message, log_ns, publish_ns) keeps its own stamps,
             # e.g. an operator frame logged at its capture time.
             topic, message = extra[0], extra[1]
             log_ns, publish_ns = (extra[2], extra[3]) if len(extra) == 4 else (now, now)
-            self._enqueue(topic, message, log_ns, publish_ns, self._counters(topic))
+            extra_counters = self._counters(topic)
+            extra_counters.received += 1
+            self._enqueue(topic, message, log_ns, publish_ns, extra_counters)
 
     # ---- message builders for device samples -------------------------------------------------------------------
     @staticmethod
@@ -292,7 +337,7 @@ class Recorder:
                 topic=c.topic, received=c.received, written=c.written, dropped=c.dropped,
                 device_dropped=c.device_dropped(), rate_hz=c.rate_hz, queue_depth=depth,
                 max_queue_depth=c.max_queue_depth, timeouts=c.timeouts, nan_samples=c.nan_samples,
-                disconnected=c.disconnected,
+                disconnected=c.disconnected, errors=c.errors, last_error=c.last_error,
             )
         return message
 
@@ -320,13 +365,8 @@ class Recorder:
                     break
                 topic, message, log_ns, publish_ns, counters = item
                 self._writer.write(topic, message, log_ns, publish_ns)
-                if topic == counters.topic:
-                    counters.written += 1
-                    counters.window_count += 1
-                else:
-                    extra = self._counters(topic)
-                    extra.written += 1
-                    extra.window_count += 1
+                counters.written += 1
+                counters.window_count += 1
                 counters.max_queue_depth = max(counters.max_queue_depth, self._writer_queue.qsize())
             self._write_stats(clock.now_ns())
         except BaseException as exc:  # disk full, permission, ...: keep what is on disk, stop everything
@@ -356,10 +396,19 @@ class Recorder:
                     pass
             self._writer.discard_if_empty()
             raise
+        for name, camera in d.cameras.items():
+            self._counters(schema.camera_color_topic(name), camera)
+        for device, topic in ((d.tactile, schema.TOPIC_TACTILE), (d.hand, schema.TOPIC_HAND_STATE),
+                              (d.arm, schema.TOPIC_ARM_STATE), (d.operator, schema.TOPIC_OPERATOR_HAND)):
+            if device is not None:
+                self._counters(topic, device)
+        with self._lock:
+            for counters in self._streams.values():
+                counters.dropped_before_start = counters.device_total_dropped()
         self._writer_thread = threading.Thread(target=self._writer_loop, name="recorder-writer", daemon=True)
         self._writer_thread.start()
         for name, camera in d.cameras.items():
-            self._counters(schema.camera_depth_topic(name), camera)
+            self._counters(schema.camera_depth_topic(name))  # the camera's own drops are counted on the colour stream
             self._spawn(self._producers, f"camera-{name}", self._camera_loop, name, camera)
             self._spawn(self._encoders, f"encoder-{name}", self._encoder_loop, name)
         if d.tactile is not None:
@@ -438,6 +487,7 @@ class Recorder:
             "duration_s": f"{(clock.now_ns() - self._started_ns) / 1e9:.3f}",
             "total_dropped": str(sum(c.dropped + c.device_dropped() for c in streams)),
             "disconnected": ",".join(c.topic for c in streams if c.disconnected),
+            "errors": "; ".join(f"{c.topic}: {c.errors} ({c.last_error})" for c in streams if c.errors),
         }
 
     # ---- live view for progress --------------------------------------------------------------------------------

@@ -175,6 +175,8 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("timeouts", "uint64", False),
         ("nan_samples", "uint64", False),  # samples holding NaN (kept as recorded; pads marked invalid)
         ("disconnected", "bool", False),
+        ("errors", "uint64", False),  # failed commands / controller steps on this stream
+        ("last_error", "string", False),
     ],
     "RecorderStats": [
         ("timestamp", _TIMESTAMP, False),

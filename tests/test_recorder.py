@@ -201,3 +201,54 @@ def test_device_failing_to_start_leaves_no_file(tmp_path):
     with pytest.raises(DeviceDisconnected, match="not connected"):
         recorder.run(1.0)
     assert list(tmp_path.iterdir()) == []
+
+
+class _LossyTactile(synthetic.SyntheticTactile):
+    """A tactile device that loses every third sample on its side (like a driver queue overflowing)."""
+
+    def __init__(self):
+        super().__init__(SMALL)
+        self.dropped = 7  # lost before the recording started: not this episode's
+
+    def read(self, timeout_s):
+        frame = super().read(timeout_s)
+        if self._ticker.index % 3 == 0:
+            self.dropped += 1
+        return frame
+
+
+def test_device_drops_during_the_recording_reach_the_stats(tmp_path):
+    device = _LossyTactile()
+    info = new_episode_info("unit", "t", build_synthetic_rig(SMALL))
+    path = Recorder(tmp_path / "lossy.mcap", info, RigDevices(tactile=device)).run(0.6)
+    with Episode(path) as episode:
+        stream = next(s for s in list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message.streams
+                      if s.topic == "/tactile")
+        assert stream.device_dropped == device.dropped - 7 > 0
+        assert episode.end_record["total_dropped"] == str(device.dropped - 7)
+
+
+class _FaultyArm(synthetic.SyntheticArm):
+    def command_tcp(self, tcp_pose):
+        raise RuntimeError("Flexiv: the E-stop is pressed; release it, then call clear_fault()")
+
+
+def test_command_errors_are_recorded_and_the_control_loop_goes_on(tmp_path):
+    from adaptac_collect.controllers import Command, Controller
+
+    class Wave(Controller):
+        def step(self, now_ns):
+            return Command(np.array([0.5, 0, 0.3, 1, 0, 0, 0.0]), np.full(16, 0.1), "test")
+
+    rig = build_synthetic_rig(SMALL)
+    devices = RigDevices(hand=rig.devices.hand, arm=_FaultyArm(SMALL))
+    path = Recorder(tmp_path / "faulty.mcap", new_episode_info("unit", "t", rig), devices, Wave()).run(0.5)
+    with Episode(path) as episode:
+        topics = episode.topics()
+        streams = {s.topic: s for s in list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message.streams}
+        assert topics["/hand/command"].count >= 10  # the hand kept being commanded
+        assert "/arm/command" not in topics and "/action" not in topics  # nothing was applied to the arm
+        assert streams["/arm/command"].errors >= 10 and "E-stop" in streams["/arm/command"].last_error
+        assert "E-stop" in episode.end_record["errors"]
+        summary = summarize(episode)
+        assert "E-stop" in summary.errors["/arm/command"]

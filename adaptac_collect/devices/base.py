@@ -107,6 +107,11 @@ class Device(abc.ABC):
     def start(self) -> None:  # noqa: B027 - optional hook
         """Open the device. Idempotent."""
 
+    def dropped_samples(self) -> int:
+        """Samples lost before a reader got them (skipped by the device, or overflowing the driver's buffer).
+        The recorder writes this to /recorder/stats as `device_dropped`. Drivers with several counters override it."""
+        return int(getattr(self, "dropped", 0) or 0)
+
     @abc.abstractmethod
     def close(self) -> None:
         """Release the device. Idempotent; never raises for an already-disconnected device."""
@@ -147,8 +152,9 @@ class Hand(Device):
     def read_state(self, timeout_s: float) -> HandState: ...
 
     @abc.abstractmethod
-    def command(self, joint_positions: np.ndarray) -> None:
-        """Send a (16,) joint position target (rad); implementations clamp to the joint limits."""
+    def command(self, joint_positions: np.ndarray) -> np.ndarray | None:
+        """Send a (16,) joint position target (rad); implementations clamp to the joint limits (and may rate-limit).
+        Returns the target actually sent (what the recorder logs as the command), or None where it is the input."""
 
 
 class Arm(Device):
@@ -156,8 +162,9 @@ class Arm(Device):
     def read_state(self, timeout_s: float) -> ArmState: ...
 
     @abc.abstractmethod
-    def command_tcp(self, tcp_pose: np.ndarray) -> None:
-        """Send a (7,) TCP target (x, y, z, qw, qx, qy, qz) in the base frame; implementations apply safety limits."""
+    def command_tcp(self, tcp_pose: np.ndarray) -> np.ndarray | None:
+        """Send a (7,) TCP target (x, y, z, qw, qx, qy, qz) in the base frame; implementations apply safety limits.
+        Returns the target actually sent (what the recorder logs), or None where it is the input."""
 
 
 class OperatorHandSource(Device):

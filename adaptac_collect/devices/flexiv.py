@@ -78,6 +78,7 @@ class FlexivArm(Arm):
         self._target: np.ndarray | None = None
         self._streaming = False  # in NRT_CARTESIAN_MOTION_FORCE and allowed to send
         self._problem: str | None = None  # fault / E-stop / lost connection, as a message
+        self._next_state_ns = 0  # when read_state() may deliver the next state
         self._stop_thread = threading.Event()
         self._thread: threading.Thread | None = None
         self.sent = 0  # commands sent to the robot
@@ -216,7 +217,7 @@ class FlexivArm(Arm):
             self.watchdog_stops += 1
 
     # -- Arm interface -------------------------------------------------------------------------------------------------
-    def command_tcp(self, tcp_pose: np.ndarray) -> None:
+    def command_tcp(self, tcp_pose: np.ndarray) -> np.ndarray:
         if self._robot is None:
             raise DeviceDisconnected("Flexiv arm is not started or was closed")
         pose = self._workspace.clamp_pose(normalized_pose(tcp_pose))
@@ -227,10 +228,24 @@ class FlexivArm(Arm):
                 self._enter_streaming()
             self._target = pose
         self._watchdog.kick()
+        return pose
 
     def read_state(self, timeout_s: float) -> ArmState:
+        """The newest state, at `state_rate_hz`: the RDK caches only its latest state, so reads are paced (an
+        unpaced reader would spin, flood the recorder and starve the command thread of the driver lock)."""
         if self._robot is None:
             raise DeviceDisconnected("Flexiv arm is not started or was closed")
+        period_ns = int(1e9 / self.config.state_rate_hz)
+        now = clock.now_ns()
+        if self._next_state_ns == 0:
+            self._next_state_ns = now
+        wait_s = (self._next_state_ns - now) / 1e9
+        if wait_s > timeout_s:
+            time.sleep(max(0.0, timeout_s))
+            raise DeviceTimeout(f"Flexiv: no new state within {timeout_s} s")
+        if wait_s > 0:
+            time.sleep(wait_s)
+        self._next_state_ns = max(self._next_state_ns + period_ns, clock.now_ns() - period_ns)
         with self._lock:
             if not self._robot.connected():
                 raise DeviceDisconnected(f"Flexiv: lost the connection to {self.config.robot_sn}")

@@ -277,13 +277,14 @@ class LeapDynamixelHand(Hand):
                 motor_position[joint] = _signed(read(motor, ADDR_PRESENT_POSITION, 4), 32) * RAD_PER_TICK
         return HandState(self.model.joint_from_motor(motor_position), velocity, current, host, host)
 
-    def command(self, joint_positions: np.ndarray) -> None:
+    def command(self, joint_positions: np.ndarray) -> np.ndarray:
         if self._port is None:
             raise DeviceDisconnected("LEAP hand is not started or was closed")
         q = require_finite(joint_positions, "LEAP hand joint target", (len(self.config.motor_ids),))
         target = self._limiter.limit(self.model.clamp(q), time.monotonic())
         self._send_goal(target)
         self._watchdog.kick()
+        return target
 
     def _hold_position(self) -> None:
         """Watchdog action: the operator's commands stopped; stay where the fingers are now."""

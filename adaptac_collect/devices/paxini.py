@@ -473,6 +473,9 @@ class PaxiniGen1Tactile(TactileSensor):
             raise DeviceError("PaXini sensor read before start(); call start() or use it as a context manager")
         return self._assembler.read(timeout_s, self.name)
 
+    def dropped_samples(self) -> int:
+        return self._assembler.dropped
+
     def stats(self) -> dict:
         return {
             "ports": {
@@ -544,6 +547,9 @@ class PaxiniGen3Tactile(TactileSensor):
         self.frames = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    def dropped_samples(self) -> int:
+        return self._assembler.dropped
 
     def start(self) -> None:
         if self._thread is not None:

@@ -177,6 +177,7 @@ class FlexivConfig:
     operational_timeout_s: float = 30.0  # how long Enable() may take to make the robot operational
     motion_timeout_s: float = 120.0  # how long homing / sensor zeroing may take
     command_rate_hz: float = 20.0  # TCP targets are streamed at this rate (5..30 Hz)
+    state_rate_hz: float = 100.0  # read_state() delivers states at this rate (the RDK only caches the newest)
     max_linear_vel: float = 0.2  # m/s, passed to SendCartesianMotionForce (robot-side limit)
     max_angular_vel: float = 1.0  # rad/s, robot-side limit
     max_linear_acc: float = 0.2  # m/s^2, robot-side limit
@@ -187,6 +188,7 @@ class FlexivConfig:
     def __post_init__(self):
         _require(" " not in self.robot_sn and self.robot_sn, "arm.robot_sn must be the serial without spaces")
         _require(5.0 <= self.command_rate_hz <= 30.0, f"arm.command_rate_hz must be 5..30, got {self.command_rate_hz}")
+        _require(1.0 <= self.state_rate_hz <= 1000.0, f"arm.state_rate_hz must be 1..1000, got {self.state_rate_hz}")
         for name in ("max_linear_vel", "max_angular_vel", "max_linear_acc", "max_angular_acc"):
             _require(getattr(self, name) > 0, f"arm.{name} must be positive")
         _require(

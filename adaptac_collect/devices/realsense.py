@@ -125,6 +125,9 @@ class RealSenseCamera(Camera):
             return None
         return self._profile.get_device().as_playback()
 
+    def dropped_samples(self) -> int:
+        return self.dropped + self.queue_dropped
+
     def stats(self) -> dict:
         return {
             "frames": self.frames,

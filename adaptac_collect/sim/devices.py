@@ -102,10 +102,10 @@ class SimHand(_SimDevice, Hand):
     def read_state(self, timeout_s: float) -> HandState:
         return self._buffer.get(timeout_s)
 
-    def command(self, joint_positions: np.ndarray) -> None:
+    def command(self, joint_positions: np.ndarray) -> np.ndarray:
         if self._buffer.closed:
             raise DeviceDisconnected("sim hand: closed; no further commands")
-        self._rig.set_hand_target(joint_positions)
+        return self._rig.set_hand_target(joint_positions)
 
 
 class SimArm(_SimDevice, Arm):
@@ -118,7 +118,7 @@ class SimArm(_SimDevice, Arm):
     def read_state(self, timeout_s: float) -> ArmState:
         return self._buffer.get(timeout_s)
 
-    def command_tcp(self, tcp_pose: np.ndarray) -> None:
+    def command_tcp(self, tcp_pose: np.ndarray) -> np.ndarray:
         if self._buffer.closed:
             raise DeviceDisconnected("sim arm: closed; no further commands")
-        self._rig.set_tcp_target(tcp_pose)
+        return self._rig.set_tcp_target(tcp_pose)

@@ -131,21 +131,23 @@ class SimRig:
         return self._mode
 
     # -- commands ------------------------------------------------------------------------------------------------------
-    def set_hand_target(self, joint_positions) -> None:
+    def set_hand_target(self, joint_positions) -> np.ndarray:
         q = np.asarray(joint_positions, dtype=float)
         if q.shape != (16,) or not np.all(np.isfinite(q)):
             raise ValueError(f"hand command must be 16 finite joint positions (rad, joints '0'..'15'), got {q!r}")
         q = self.hand_model.clamp(q)
         with self._cmd_lock:
             self._hand_target = q
+        return q
 
-    def set_tcp_target(self, tcp_pose) -> None:
+    def set_tcp_target(self, tcp_pose) -> np.ndarray:
         pose = np.asarray(tcp_pose, dtype=float)
         if pose.shape != (7,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"TCP command must be 7 finite values (x, y, z, qw, qx, qy, qz), got {pose!r}")
         safe = self._safe_pose(pose)
         with self._cmd_lock:
             self._tcp_target = safe
+        return safe
 
     def _safe_pose(self, pose: np.ndarray) -> np.ndarray:
         norm = np.linalg.norm(pose[3:])

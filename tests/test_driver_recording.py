@@ -1,0 +1,506 @@
+"""Each real driver on its protocol fake, recorded end to end through the Recorder, then read back from the episode.
+
+The fakes speak the real wire protocols (PaXini GEN1 frames and the Dynamixel Protocol 2.0 bus on pseudo-terminals,
+a RealSense recording played through librealsense, a behavioural flexivrdk 1.x), so what these tests check is the
+whole path: driver -> device loop -> queues -> writer -> MCAP -> reader -> codec, against what the fake sent.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from fakes import flexivrdk_fake
+from fakes.flexivrdk_fake import HOME_Q, HOME_TCP_POSE, FakeRobotWorld
+
+from adaptac_collect import codec, schema
+from adaptac_collect.controllers import Command, Controller
+from adaptac_collect.episode_reader import Episode
+from adaptac_collect.episode_summary import summarize
+from adaptac_collect.episode_writer import recording_path_for
+from adaptac_collect.recorder import Recorder, RecorderConfig, RigDevices
+from adaptac_collect.rigs import camera_calibration, new_episode_info
+
+REALSENSE_REASON = (
+    "pyrealsense2 cannot be imported: pip install 'adaptac[realsense]' (and apt-get install libusb-1.0-0)"
+)
+PAXINI_REASON = "pyserial is needed by the PaXini GEN1 driver: pip install 'adaptac[paxini]'"
+LEAP_REASON = "dynamixel-sdk is needed by the LEAP hand driver: pip install 'adaptac[leap]'"
+
+RECORD_S = 1.5  # recording length where a device does not end the episode by itself
+DEVICE_END_LIMIT_S = 10.0  # recordings that end when their device disconnects must do so well before this
+CAMERA_NAME = "front"
+CAMERA_FPS = 30
+CAMERA_FRAMES = 45  # 1.5 s of playback
+CAMERA_WIDTH, CAMERA_HEIGHT = 64, 48
+CAMERA_FX = 50.0  # what fakes.realsense_recording writes by default
+MAX_ALIGN_SEAMS = 10  # empty rows + columns align may leave in a 64x48 depth image (6 seen at 940 mm)
+JPEG_TOLERANCE = 4  # flat colour through JPEG at the recorder's quality, per channel
+TACTILE_CYCLES = 120  # board cycles at 100 Hz before the unplug
+TACTILE_RATE_HZ = 100.0
+TACTILE_IDLE_GAP_S = 0.004
+ARM_SERIAL = "Rizon4-777001"
+EXTERNAL_WRENCH = (1.5, -2.0, 3.25, 0.1, -0.2, 0.3)
+RDK_STATE_RATE_HZ = 1000.0  # the RDK refreshes robot states at 1 kHz: more distinct states per second cannot exist
+DYNAMIXEL_CENTER_TICKS = 2048  # joint angle 0 = motor at pi
+DYNAMIXEL_TICKS_PER_RAD = 4096 / (2 * math.pi)
+HAND_WAVE_HZ = 0.5
+HAND_WAVE_AMPLITUDES = np.linspace(0.1, 0.3, 16)  # rad; well inside every joint's limits around 0
+HAND_TRACKING_TOLERANCE_RAD = 0.1  # fake servos follow at 4.6 rad/s; the wave moves at most ~0.94 rad/s
+ARM_WAVE_M = 0.02  # TCP target swing along y around the home pose
+ARM_STREAM_LAG_M = 0.005  # the wave moves ~0.063 m/s; one 20 Hz stream period behind is ~3 mm
+
+
+# ---- recording and reading helpers -----------------------------------------------------------------------------------
+def record(path: Path, devices: RigDevices, seconds: float, controller: Controller | None = None, rig=None) -> Path:
+    rig_like = rig or SimpleNamespace(name="bench", hand_side="right")
+    # What rigs.build_real_rig adds to build_real_devices' rig: the cameras' calibration and base->camera poses.
+    calibration = {f"camera/{name}": camera_calibration(name, cam) for name, cam in devices.cameras.items()}
+    camera_poses = [(schema.FRAME_BASE, schema.camera_frame(name), cam.extrinsics_base_from_camera)
+                    for name, cam in devices.cameras.items()]
+    recorder = Recorder(
+        path,
+        new_episode_info("driver-recording", "pytest", rig_like),
+        devices,
+        controller,
+        RecorderConfig(),
+        calibration,
+        getattr(rig, "robot", None),
+        getattr(rig, "hand_model_urdf", None),
+        camera_poses,
+    )
+    return recorder.run(seconds)
+
+
+def final_stats(episode: Episode) -> dict:
+    stats = [s.message for s in episode.messages(schema.TOPIC_RECORDER_STATS)]
+    assert stats, "the episode has no /recorder/stats"
+    return {s.topic: s for s in stats[-1].streams}
+
+
+def messages(episode: Episode, topic: str) -> list:
+    return list(episode.messages(topic))
+
+
+def log_rate_hz(samples: list) -> float:
+    times = np.array([s.log_time_ns for s in samples], dtype=np.int64)
+    return (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
+
+
+def assert_closed_cleanly(path: Path, episode: Episode) -> None:
+    assert not recording_path_for(path).exists(), "the .recording file was left behind"
+    assert episode.end_record is not None and summarize(episode).complete
+    assert episode.verify() == sum(t.count for t in episode.topics().values())  # every chunk CRC-checks
+
+
+def assert_lossless(episode: Episode, stats: dict, topics: list[str]) -> None:
+    counts = episode.topics()
+    for topic in topics:
+        stream = stats[topic]
+        assert stream.dropped == 0 and stream.device_dropped == 0, (topic, stream)
+        assert stream.written == counts[topic].count, topic
+        if stream.received:  # derived topics (/tf from /arm/state) have no receive count of their own
+            assert stream.received == stream.written, topic
+
+
+# ---- RealSense -------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def camera_recording(tmp_path_factory) -> Path:
+    pytest.importorskip("pyrealsense2", reason=REALSENSE_REASON, exc_type=ImportError)
+    from fakes.realsense_recording import record_synthetic_rgbd
+
+    path = tmp_path_factory.mktemp("realsense") / "front.db3"
+    record_synthetic_rgbd(path, range(CAMERA_FRAMES), width=CAMERA_WIDTH, height=CAMERA_HEIGHT, fps=CAMERA_FPS)
+    return path
+
+
+def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path):
+    from fakes.realsense_recording import DEPTH_BASE_MM, synthetic_frame
+
+    from adaptac_collect.devices.real_config import RealSenseConfig
+    from adaptac_collect.devices.realsense import RealSenseCamera
+
+    camera = RealSenseCamera(
+        RealSenseConfig(name=CAMERA_NAME, width=CAMERA_WIDTH, height=CAMERA_HEIGHT, fps=CAMERA_FPS,
+                        playback_file=str(camera_recording))
+    )
+    camera.start()  # the calibration record needs the intrinsics before recording (start() is idempotent)
+    started = time.monotonic()
+    try:
+        path = record(tmp_path / "realsense.mcap", RigDevices(cameras={CAMERA_NAME: camera}), DEVICE_END_LIMIT_S)
+    finally:
+        camera.close()
+    assert time.monotonic() - started < DEVICE_END_LIMIT_S / 2  # the end of the file ended the episode
+    color_topic, depth_topic = schema.camera_color_topic(CAMERA_NAME), schema.camera_depth_topic(CAMERA_NAME)
+    with Episode(path) as episode:
+        colors, depths = messages(episode, color_topic), messages(episode, depth_topic)
+        (calibration,) = messages(episode, schema.camera_calibration_topic(CAMERA_NAME))
+        stats = final_stats(episode)
+        assert_lossless(episode, stats, [color_topic, depth_topic])
+        assert_closed_cleanly(path, episode)
+        assert episode.calibration[f"camera/{CAMERA_NAME}"]["fx"] == CAMERA_FX
+        end = episode.end_record
+
+    assert len(colors) == len(depths) == camera.frames  # every frame the driver delivered is in the episode
+    assert len(colors) >= CAMERA_FRAMES - 3  # playback may lose a frame at start-up, never in the middle
+    numbers = []
+    for color_sample, depth_sample in zip(colors, depths):
+        assert color_sample.log_time_ns == depth_sample.log_time_ns
+        depth = codec.decode_depth(depth_sample.message)
+        assert depth.shape == (CAMERA_HEIGHT, CAMERA_WIDTH)
+        # 0 = no depth. librealsense's align-to-colour leaves whole rows / columns empty where its reprojection
+        # rounds past a pixel seam (more of them the farther the depth); anything else would be lost data.
+        holes = depth == 0
+        seam_rows, seam_cols = holes.all(axis=1), holes.all(axis=0)
+        assert not np.any(holes & ~seam_rows[:, None] & ~seam_cols[None, :])
+        assert seam_rows.sum() + seam_cols.sum() <= MAX_ALIGN_SEAMS
+        measured = depth[~holes]
+        number = (int(measured[0]) - DEPTH_BASE_MM) // 10  # the fake encodes the frame number in the depth
+        spec = synthetic_frame(number, CAMERA_FPS)
+        assert np.all(measured == spec.depth_mm)
+        color = codec.decode_color(color_sample.message)
+        assert color.shape == (CAMERA_HEIGHT, CAMERA_WIDTH, 3)
+        assert np.abs(color.astype(int) - spec.color).max() <= JPEG_TOLERANCE, (number, color[0, 0], spec.color)
+        numbers.append(number)
+    assert numbers == list(range(numbers[0], CAMERA_FRAMES))  # consecutive up to the last recorded frame
+    publish_steps_ms = np.diff([s.publish_time_ns for s in colors]) / 1e6
+    assert np.median(publish_steps_ms) == pytest.approx(1000 / CAMERA_FPS, abs=3.0)  # the camera's own clock
+    assert log_rate_hz(colors) == pytest.approx(CAMERA_FPS, rel=0.2)  # real-time playback
+    assert calibration.message.K[0] == CAMERA_FX and calibration.message.width == CAMERA_WIDTH
+    assert stats[color_topic].disconnected and stats[depth_topic].disconnected  # end of the recording
+    assert color_topic in end["disconnected"].split(",")
+
+
+# ---- PaXini GEN1 -----------------------------------------------------------------------------------------------------
+def test_paxini_gen1_stream_with_unplug_recorded_bit_exact(tmp_path):
+    pytest.importorskip("serial", reason=PAXINI_REASON)
+    from fakes.paxini_board import FakePaxiniGen1Board, Gen1StreamPlan
+
+    from adaptac_collect.devices.paxini import GROUP_EE, PaxiniGen1Tactile
+    from adaptac_collect.devices.real_config import PaxiniGen1Config, PaxiniGen1PortConfig
+    from adaptac_collect.tactile_layout import PAD_NAMES
+
+    board = FakePaxiniGen1Board()
+    sensor = PaxiniGen1Tactile(
+        PaxiniGen1Config(ports=(PaxiniGen1PortConfig(board.path, "thumb", "index"),), idle_gap_s=TACTILE_IDLE_GAP_S)
+    )
+    # Mid-stream truncations, then the cable is pulled in the middle of one more frame.
+    plan = Gen1StreamPlan(cycles=TACTILE_CYCLES, rate_hz=TACTILE_RATE_HZ, seed=21, unplug_after=True,
+                          truncate_final_frame=True)
+    try:
+        sensor.start()  # the port must be open before the board streams (start() discards stale input)
+        board.start(plan)
+        started = time.monotonic()
+        path = record(tmp_path / "paxini.mcap", RigDevices(tactile=sensor), DEVICE_END_LIMIT_S)
+        elapsed = time.monotonic() - started
+        board.join()
+    finally:
+        sensor.close()
+        board.close()
+    assert elapsed < DEVICE_END_LIMIT_S / 2  # the unplug ended the episode
+    driver = sensor.stats()
+    with Episode(path) as episode:
+        samples = messages(episode, schema.TOPIC_TACTILE)
+        stats = final_stats(episode)
+        assert_lossless(episode, stats, [schema.TOPIC_TACTILE])
+        assert_closed_cleanly(path, episode)
+        end = episode.end_record
+    assert stats[schema.TOPIC_TACTILE].disconnected
+    assert schema.TOPIC_TACTILE in end["disconnected"].split(",")
+    assert len(samples) == driver["emitted"] and driver["queue_dropped"] == 0  # every frame before the unplug
+
+    board_pads = {PAD_NAMES.index(f"{finger}_{side}") for finger in ("thumb", "index") for side in ("tip", "pulp")}
+    recorded = {pad: set() for pad in range(len(PAD_NAMES))}
+    for sample in samples:
+        assert sample.log_time_ns == sample.publish_time_ns  # the boards have no clock of their own
+        forces, valid = codec.tactile_from_message(sample.message)
+        assert forces.shape == (8, 15, 3) and forces.dtype == np.float32
+        assert set(np.flatnonzero(valid)) <= board_pads  # pads of the unconnected board are never valid
+        for pad in np.flatnonzero(valid):
+            recorded[pad].add(forces[pad].tobytes())
+    ledger = board.ledger
+    intact = [f for f in ledger.frames if f.intact]
+    assert driver["ports"][board.path]["frames"] == len(intact)
+    assert ledger.truncated_midstream > 0 and ledger.truncated_final == 1
+    assert driver["ports"][board.path]["malformed"] == ledger.truncated_midstream + ledger.truncated_final
+    for sent in ledger.frames:
+        finger = "thumb" if sent.group == GROUP_EE else "index"
+        pad = PAD_NAMES.index(f"{finger}_{sent.segment}")
+        # newtons in the canonical layout, bit-exact; a truncated frame's reading never appears
+        assert (sent.forces.astype(np.float32).tobytes() in recorded[pad]) == sent.intact, (sent.cycle, pad)
+    assert log_rate_hz(samples) == pytest.approx(TACTILE_RATE_HZ, rel=0.35)  # one frame per board cycle
+
+
+def test_paxini_drops_before_the_recording_are_not_charged_to_it(tmp_path):
+    pytest.importorskip("serial", reason=PAXINI_REASON)
+    from fakes.paxini_board import FakePaxiniGen1Board, Gen1StreamPlan
+
+    from adaptac_collect.devices.paxini import PaxiniGen1Tactile
+    from adaptac_collect.devices.real_config import PaxiniGen1Config, PaxiniGen1PortConfig
+
+    board = FakePaxiniGen1Board()
+    sensor = PaxiniGen1Tactile(
+        PaxiniGen1Config(ports=(PaxiniGen1PortConfig(board.path, "thumb", "index"),), idle_gap_s=TACTILE_IDLE_GAP_S,
+                         queue_size=4)
+    )
+    try:
+        sensor.start()
+        # Nobody reads for 30 board cycles (a stalled consumer): the 4-frame queue must drop the oldest.
+        board.start(Gen1StreamPlan(cycles=30, truncate_probability=0.0, unplug_after=True, truncate_final_frame=False))
+        board.join()
+        time.sleep(0.2)
+        path = record(tmp_path / "paxini_drops.mcap", RigDevices(tactile=sensor), DEVICE_END_LIMIT_S)
+    finally:
+        sensor.close()
+        board.close()
+    driver_dropped = sensor.stats()["queue_dropped"]
+    assert driver_dropped > 0
+    with Episode(path) as episode:
+        stream = final_stats(episode)[schema.TOPIC_TACTILE]
+        end = episode.end_record
+    # The driver's drops are visible to the recorder (dropped_samples), but these all happened before the recording
+    # started, so the episode is charged none of them; the frames still queued are recorded.
+    assert sensor.dropped_samples() == driver_dropped
+    assert stream.device_dropped == 0 and end["total_dropped"] == "0"
+    assert stream.written == 4
+
+
+# ---- LEAP hand over Dynamixel ----------------------------------------------------------------------------------------
+@pytest.fixture
+def dynamixel_bus():
+    pytest.importorskip("dynamixel_sdk", reason=LEAP_REASON)
+    from fakes.dynamixel_bus import FakeDynamixelBus
+
+    bus = FakeDynamixelBus()
+    yield bus
+    bus.close()
+
+
+def leap_hand(bus):
+    from adaptac_collect.devices.leap_dynamixel import LeapDynamixelHand
+    from adaptac_collect.devices.real_config import LeapHandConfig
+
+    return LeapDynamixelHand(LeapHandConfig(port=bus.path))
+
+
+def joint_ticks(q: np.ndarray) -> np.ndarray:
+    """Goal/present position ticks for joint angles (motor k = q[k] + pi, 4096 ticks per turn)."""
+    return DYNAMIXEL_CENTER_TICKS + np.rint(np.asarray(q) * DYNAMIXEL_TICKS_PER_RAD).astype(int)
+
+
+def test_leap_hand_state_recorded_as_the_fake_motors_ticks(dynamixel_bus, tmp_path):
+    from fakes.dynamixel_bus import ADDR_GOAL_POSITION, ADDR_PRESENT_POSITION
+
+    hand = leap_hand(dynamixel_bus)
+    # Every motor at its own position inside the joint limits: start() holds it there, so nothing moves.
+    fractions = np.linspace(0.2, 0.8, 16)
+    ticks = joint_ticks(hand.model.lower + fractions * (hand.model.upper - hand.model.lower))
+    for motor, tick in enumerate(ticks):
+        dynamixel_bus.set_register(motor, ADDR_PRESENT_POSITION, 4, int(tick))
+        dynamixel_bus.set_register(motor, ADDR_GOAL_POSITION, 4, int(tick))
+    expected_q = (ticks - DYNAMIXEL_CENTER_TICKS) / DYNAMIXEL_TICKS_PER_RAD
+    path = record(tmp_path / "leap_state.mcap", RigDevices(hand=hand), RECORD_S)
+    with Episode(path) as episode:
+        states = messages(episode, schema.TOPIC_HAND_STATE)
+        stats = final_stats(episode)
+        assert_lossless(episode, stats, [schema.TOPIC_HAND_STATE])
+        assert_closed_cleanly(path, episode)
+        assert schema.TOPIC_HAND_COMMAND not in episode.topics()  # no controller, no commands
+    assert len(states) >= 50 and log_rate_hz(states) > 50  # a sync read per sample, as fast as the bus answers
+    for sample in states:
+        assert list(sample.message.names) == [str(k) for k in range(16)]
+        np.testing.assert_allclose(codec.joints_from_message(sample.message, hand.joint_names), expected_q, atol=1e-12)
+        assert np.all(np.asarray(sample.message.velocity) == 0) and np.all(np.asarray(sample.message.effort) == 0)
+        assert sample.log_time_ns == sample.publish_time_ns
+
+
+class JointWave(Controller):
+    """Slow sine on every joint from the flat pose; remembers what it sent (a hand-only controller)."""
+
+    def __init__(self, amplitudes: np.ndarray, wave_hz: float, arm_home: np.ndarray | None = None):
+        self.amplitudes = np.asarray(amplitudes, float)
+        self.wave_hz = wave_hz
+        self.arm_home = arm_home
+        self.sent: list[Command] = []
+        self._start_ns: int | None = None
+
+    def reset(self) -> None:
+        self._start_ns = None
+        self.sent.clear()
+
+    def step(self, now_ns: int) -> Command:
+        if self._start_ns is None:
+            self._start_ns = now_ns
+        phase = math.sin(2 * math.pi * self.wave_hz * (now_ns - self._start_ns) / 1e9)
+        tcp = None
+        if self.arm_home is not None:
+            tcp = self.arm_home.copy()
+            tcp[1] += ARM_WAVE_M * phase
+        command = Command(tcp_target=tcp, hand_q=self.amplitudes * phase, source="pytest-wave")
+        self.sent.append(command)
+        return command
+
+
+def test_leap_hand_commands_reach_the_bus_and_the_episode(dynamixel_bus, tmp_path):
+    from fakes.dynamixel_bus import ADDR_GOAL_POSITION, INST_SYNC_WRITE
+
+    hand = leap_hand(dynamixel_bus)
+    controller = JointWave(HAND_WAVE_AMPLITUDES, HAND_WAVE_HZ)
+    path = record(tmp_path / "leap_command.mcap", RigDevices(hand=hand), RECORD_S, controller)
+    with Episode(path) as episode:
+        commands = messages(episode, schema.TOPIC_HAND_COMMAND)
+        states = messages(episode, schema.TOPIC_HAND_STATE)
+        stats = final_stats(episode)
+        assert_lossless(episode, stats, [schema.TOPIC_HAND_COMMAND, schema.TOPIC_HAND_STATE])
+        assert_closed_cleanly(path, episode)
+        topics = episode.topics()
+    assert schema.TOPIC_ACTION not in topics and schema.TOPIC_ARM_COMMAND not in topics  # /action needs the arm too
+    sent = controller.sent
+    assert len(commands) == len(sent) and log_rate_hz(commands) == pytest.approx(RecorderConfig().control_rate_hz,
+                                                                                  rel=0.15)
+    for sample, command in zip(commands, sent):
+        # the command as the driver applied it (clamped and rate-limited): the wave stays inside both, so equal
+        np.testing.assert_allclose(codec.joints_from_message(sample.message, hand.joint_names), command.hand_q,
+                                   rtol=0, atol=1e-12)
+    # One sync write of the goal per command, after the one that holds the start pose (and no watchdog holds).
+    goal_writes = [p for _, p in dynamixel_bus.instructions(INST_SYNC_WRITE)
+                   if int.from_bytes(p[0:2], "little") == ADDR_GOAL_POSITION]
+    assert hand.holds == 0 and len(goal_writes) == len(sent) + 1
+    goals = np.array([dynamixel_bus.register(j, ADDR_GOAL_POSITION, 4, signed=True) for j in range(16)])
+    np.testing.assert_array_equal(goals, joint_ticks(sent[-1].hand_q))  # the wave is within limits and rate
+    # The recorded state follows the recorded commands (the fake servos move towards their goals).
+    command_times = np.array([s.log_time_ns for s in commands])
+    command_q = np.array([c.hand_q for c in sent])
+    settled = [s for s in states if s.log_time_ns > command_times[0] + 0.3e9]
+    assert settled
+    for sample in settled:
+        latest = command_q[np.searchsorted(command_times, sample.log_time_ns, side="right") - 1]
+        q = codec.joints_from_message(sample.message, hand.joint_names)
+        assert np.abs(q - latest).max() < HAND_TRACKING_TOLERANCE_RAD
+    assert np.abs(command_q).max() > 0.25  # the wave did move the fingers
+
+
+# ---- Flexiv ----------------------------------------------------------------------------------------------------------
+@pytest.fixture
+def robot_world(monkeypatch):
+    flexivrdk_fake.reset()
+    flexivrdk_fake.install(monkeypatch)  # no flexivrdk wheel exists for Python 3.11: the fake stands in for it
+    world = FakeRobotWorld.create(ARM_SERIAL)
+    world.ext_wrench = np.array(EXTERNAL_WRENCH)
+    yield world
+    flexivrdk_fake.reset()
+
+
+def test_flexiv_arm_state_and_tcp_recorded(robot_world, tmp_path):
+    from adaptac_collect.devices.flexiv import FlexivArm
+    from adaptac_collect.devices.real_config import FlexivConfig
+
+    arm = FlexivArm(FlexivConfig(robot_sn=ARM_SERIAL))
+    path = record(tmp_path / "flexiv.mcap", RigDevices(arm=arm), 1.0)
+    with Episode(path) as episode:
+        states = messages(episode, schema.TOPIC_ARM_STATE)
+        transforms = messages(episode, schema.TOPIC_TF)
+        stats = final_stats(episode)
+        assert_closed_cleanly(path, episode)
+    assert robot_world.ft_zeroed and robot_world.stops >= 1  # brought up, and stopped on close
+    assert states and transforms
+    home_tcp = codec.pose7_to_matrix(np.array(HOME_TCP_POSE))
+    for sample in states:  # the home plan ran before recording: the arm rests at the fake's home pose
+        np.testing.assert_allclose(sample.message.tcp_pose, HOME_TCP_POSE, atol=1e-12)
+        np.testing.assert_allclose(sample.message.joint_positions, HOME_Q, atol=1e-12)
+        np.testing.assert_allclose(sample.message.external_wrench, EXTERNAL_WRENCH, atol=1e-12)
+        assert sample.message.frame_id == schema.FRAME_BASE
+    for sample in transforms:
+        (key, matrix), = codec.transforms_from_message(sample.message).items()
+        assert key == (schema.FRAME_BASE, schema.FRAME_TCP)
+        np.testing.assert_allclose(matrix, home_tcp, atol=1e-9)
+    rate = log_rate_hz(states)
+    stream = stats[schema.TOPIC_ARM_STATE]
+    assert (
+        rate <= RDK_STATE_RATE_HZ * 1.1 and stream.dropped == 0
+    ), (
+        f"/arm/state recorded at {rate:.0f} Hz (the RDK updates at {RDK_STATE_RATE_HZ:.0f} Hz) with "
+        f"{stream.dropped} dropped of {stream.received} received",
+    )
+    assert_lossless(episode, stats, [schema.TOPIC_ARM_STATE, schema.TOPIC_TF])
+    assert [s.log_time_ns for s in transforms] == [s.log_time_ns for s in states]  # one /tf per state
+
+
+# ---- the whole real rig from a RIG.yaml ------------------------------------------------------------------------------
+def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
+    pytest.importorskip("serial", reason=PAXINI_REASON)
+    pytest.importorskip("dynamixel_sdk", reason=LEAP_REASON)
+    from fakes.dynamixel_bus import ADDR_GOAL_POSITION, FakeDynamixelBus
+    from fakes.paxini_board import FakePaxiniGen1Board, Gen1StreamPlan
+
+    from adaptac_collect.devices.real_config import build_real_devices
+    from adaptac_collect.tactile_layout import PAD_NAMES
+
+    board, bus = FakePaxiniGen1Board(), FakeDynamixelBus()
+    rig_yaml = tmp_path / "RIG.yaml"
+    rig_yaml.write_text(
+        "name: fake-bench\n"
+        f"cameras:\n  - {{name: {CAMERA_NAME}, width: {CAMERA_WIDTH}, height: {CAMERA_HEIGHT}, fps: {CAMERA_FPS}, "
+        f"playback_file: {camera_recording}}}\n"
+        "tactile:\n  backend: paxini_gen1\n  gen1:\n"
+        f"    idle_gap_s: {TACTILE_IDLE_GAP_S}\n"
+        f"    ports:\n      - {{path: {board.path}, finger_group_ee: middle, finger_group_ff: ring}}\n"
+        f"hand:\n  port: {bus.path}\n  side: right\n"
+        f"arm:\n  robot_sn: {ARM_SERIAL}\n"
+    )
+    controller = JointWave(HAND_WAVE_AMPLITUDES, HAND_WAVE_HZ, arm_home=np.array(HOME_TCP_POSE))
+    rig = None
+    try:
+        rig = build_real_devices(rig_yaml)  # starts the camera (its intrinsics go into the calibration record)
+        devices = rig.devices
+        devices.tactile.start()
+        board.start(Gen1StreamPlan(cycles=int(TACTILE_RATE_HZ * RECORD_S * 2), truncate_probability=0.0,
+                                   unplug_after=False, truncate_final_frame=False))
+        path = record(tmp_path / "rig.mcap", devices, RECORD_S, controller, rig=rig)
+    finally:
+        if rig is not None:
+            rig.close()
+        board.close()
+        bus.close()
+    color_topic, depth_topic = schema.camera_color_topic(CAMERA_NAME), schema.camera_depth_topic(CAMERA_NAME)
+    sensor_topics = [color_topic, depth_topic, schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE]
+    command_topics = [schema.TOPIC_HAND_COMMAND, schema.TOPIC_ARM_COMMAND, schema.TOPIC_ACTION]
+    with Episode(path) as episode:
+        topics = episode.topics()
+        stats = final_stats(episode)
+        actions = messages(episode, schema.TOPIC_ACTION)
+        arm_commands = messages(episode, schema.TOPIC_ARM_COMMAND)
+        tactile = messages(episode, schema.TOPIC_TACTILE)
+        arm_rate = log_rate_hz(messages(episode, schema.TOPIC_ARM_STATE))
+        # Checked first: while the arm loop spins, nothing below is meaningful.
+        assert arm_rate <= RDK_STATE_RATE_HZ * 1.1, f"/arm/state recorded at {arm_rate:.0f} Hz"
+        assert_closed_cleanly(path, episode)
+        assert episode.info.rig == "fake-bench" and episode.info.hand_side == "right"
+        assert "<robot" in episode.hand_model_urdf
+        assert episode.metadata[schema.METADATA_ROBOT]["arm"] == f"Flexiv Rizon 4 {ARM_SERIAL}"
+        assert episode.calibration[f"camera/{CAMERA_NAME}"]["fx"] == CAMERA_FX
+    for topic in sensor_topics + command_topics + [schema.TOPIC_TF, schema.camera_calibration_topic(CAMERA_NAME)]:
+        assert topics[topic].count > 0, topic
+    # The camera plays from build_real_devices on (its queue keeps the newest frames while the rest starts up).
+    assert topics[color_topic].count == topics[depth_topic].count >= CAMERA_FPS * RECORD_S * 0.5
+    assert topics[schema.TOPIC_TACTILE].count >= TACTILE_RATE_HZ * RECORD_S * 0.6
+    assert topics[schema.TOPIC_HAND_STATE].count >= 50 and topics[schema.TOPIC_ARM_STATE].count >= 50
+    # The controller's every command went to both devices and into /action.
+    sent = controller.sent
+    assert len(actions) == len(arm_commands) == len(sent)
+    for action, arm_command, command in zip(actions, arm_commands, sent):
+        np.testing.assert_allclose(action.message.values, codec.action_vector(command.tcp_target, command.hand_q))
+        np.testing.assert_allclose(arm_command.message.tcp_target, command.tcp_target)
+        assert action.message.source == "pytest-wave"
+    assert robot_world.commands  # the arm streamed TCP targets to the (fake) robot
+    # The arm streams the newest target at 20 Hz: the last one sent is at most one stream period behind.
+    np.testing.assert_allclose(robot_world.commands[-1][1][1], sent[-1].tcp_target[1], atol=ARM_STREAM_LAG_M)
+    goals = np.array([bus.register(j, ADDR_GOAL_POSITION, 4, signed=True) for j in range(16)])
+    np.testing.assert_array_equal(goals, joint_ticks(sent[-1].hand_q))
+    valid_pads = {int(p) for s in tactile for p in np.flatnonzero(codec.tactile_from_message(s.message)[1])}
+    assert valid_pads == {PAD_NAMES.index(f"{f}_{s}") for f in ("middle", "ring") for s in ("tip", "pulp")}
+    assert_lossless(episode, stats, sensor_topics + command_topics)
