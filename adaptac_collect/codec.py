@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from adaptac_collect import schema
 from adaptac_collect.devices.base import (
@@ -102,11 +101,15 @@ def intrinsics_from_calibration(message, depth_scale_m: float) -> CameraIntrinsi
 # ---- transforms ---------------------------------------------------------------------------------------------------
 def matrix_to_pose7(matrix: np.ndarray) -> np.ndarray:
     """4x4 -> (x, y, z, qw, qx, qy, qz)."""
+    from scipy.spatial.transform import Rotation  # lazy: 0.2 s of start-up that most commands never need
+
     x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
     return np.array([*matrix[:3, 3], w, x, y, z])
 
 
 def pose7_to_matrix(pose: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
     pose = np.asarray(pose, dtype=float)
     matrix = np.eye(4)
     matrix[:3, :3] = Rotation.from_quat([pose[4], pose[5], pose[6], pose[3]]).as_matrix()

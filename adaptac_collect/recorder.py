@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import scipy.spatial.transform  # noqa: F401 - loaded up front, not in a device loop on its first arm sample
 
 from adaptac_collect import clock, codec, schema
 from adaptac_collect.controllers import Command, Controller
