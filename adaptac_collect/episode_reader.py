@@ -12,13 +12,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import struct
+import zlib
+
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
+from mcap.records import Chunk
 from mcap_protobuf.decoder import DecoderFactory
 
 from adaptac_collect import schema
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
 class EpisodeError(Exception):
@@ -100,6 +109,47 @@ def _check_container(path: Path) -> None:
         )
 
 
+@dataclass(frozen=True, slots=True)
+class _MessageRecord:
+    channel_id: int
+    sequence: int
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+def _chunk_messages(chunk: Chunk, validate_crc: bool) -> list[_MessageRecord]:
+    """The message records of one chunk, parsed with struct over the decompressed bytes (the mcap library's
+    generic record reader costs ~10x more per message; schema and channel records come from the summary)."""
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:  # lz4 and whatever else the library knows
+        from mcap.stream_reader import get_chunk_data_stream
+
+        stream, _ = get_chunk_data_stream(chunk, validate_crc)
+        data = stream.read(chunk.uncompressed_size)
+    if len(data) != chunk.uncompressed_size:
+        raise McapError(f"chunk decompressed to {len(data)} bytes, its header says {chunk.uncompressed_size}")
+    if validate_crc and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise McapError(f"chunk CRC mismatch (expected {chunk.uncompressed_crc:#x})")
+    out = []
+    offset, size = 0, len(data)
+    message_opcode = Opcode.MESSAGE
+    while offset < size:
+        opcode, length = _RECORD_HEADER.unpack_from(data, offset)
+        body = offset + _RECORD_HEADER.size
+        offset = body + length
+        if offset > size:
+            raise McapError(f"a record in a chunk runs {offset - size} bytes past the chunk's end")
+        if opcode == message_opcode:
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(data, body)
+            out.append(_MessageRecord(channel_id, sequence, log_time, publish_time,
+                                      data[body + _MESSAGE_HEADER.size : offset]))
+    return out
+
+
 class Episode:
     """An open, validated episode. Use as a context manager or call `close()`.
 
@@ -112,7 +162,7 @@ class Episode:
         _check_container(self.path)
         self._file = open(self.path, "rb")
         try:
-            self._reader = make_reader(self._file, validate_crcs=True)
+            self._reader = make_reader(self._file)
             summary = self._reader.get_summary()
             if summary is None:
                 raise TruncatedEpisodeError(self.path, "the file has no summary section", REPAIR_FIX.format(path=path))
@@ -232,21 +282,28 @@ class Episode:
         start_ns: int | None = None,
         end_ns: int | None = None,
         decode: bool = True,
+        validate_crcs: bool = False,
     ) -> Iterator[Sample]:
-        """Messages in log-time order within the trim window (and [start_ns, end_ns] if given)."""
+        """Messages in log-time order within the trim window (and [start_ns, end_ns] if given).
+
+        Damaged chunks raise CorruptEpisodeError (decompression and record parsing catch damage; `validate_crcs`
+        also checks every chunk's CRC, as `verify()` does).
+        """
         if isinstance(topics, str):
             topics = [topics]
         start = self.window_ns[0] if start_ns is None else max(start_ns, self.window_ns[0])
         end = self.window_ns[1] if end_ns is None else min(end_ns, self.window_ns[1])
+        channels = self._summary.channels
+        wanted = {cid for cid, ch in channels.items() if topics is None or ch.topic in set(topics)}
         try:
-            for schema_record, channel, message in self._reader.iter_messages(
-                topics=list(topics) if topics is not None else None,
-                starting_at=start,
-                ending_at=end,
-                log_time_order=True,
-            ):
-                payload = self._decode(schema_record, channel, message) if decode else message.data
-                yield Sample(channel.topic, message.log_time, message.publish_time, payload)
+            for record in self._ordered_records(wanted, start, end, validate_crcs):
+                channel = channels[record.channel_id]
+                if decode:
+                    schema_record = self._summary.schemas.get(channel.schema_id)
+                    payload = self._decode(schema_record, channel, record)
+                else:
+                    payload = record.data
+                yield Sample(channel.topic, record.log_time, record.publish_time, payload)
         except EpisodeError:
             raise
         except Exception as exc:  # McapError, CRC errors, zstd/lz4 errors, struct errors: all mean a damaged chunk
@@ -254,9 +311,46 @@ class Episode:
                 self.path, f"a chunk is corrupt ({type(exc).__name__}: {exc})", REPAIR_FIX.format(path=self.path)
             ) from exc
 
+    def _ordered_records(self, channel_ids: set[int], start: int, end: int, validate_crcs: bool) -> Iterator:
+        """Message records of `channel_ids` in [start, end], in log-time order, one chunk in memory at a time.
+
+        Chunks are read in order of their first message; a message is released once no later chunk can hold an
+        earlier one (every later chunk starts after it). One sort per chunk instead of a heap operation per message:
+        this is the reader's hot path (a 60 s episode holds ~30k messages).
+        """
+        if not self._summary.chunk_indexes:  # an unchunked file: let the library read it linearly
+            topics = [self._summary.channels[cid].topic for cid in channel_ids]
+            for _, _, record in self._reader.iter_messages(topics=topics, starting_at=start, ending_at=end):
+                yield record
+            return
+        chunks = sorted(
+            (c for c in self._summary.chunk_indexes
+             if c.message_end_time >= start and c.message_start_time <= end
+             and any(cid in channel_ids for cid in c.message_index_offsets)),
+            key=lambda c: (c.message_start_time, c.chunk_start_offset),
+        )
+        pending: list = []
+        for k, index in enumerate(chunks):
+            self._file.seek(index.chunk_start_offset + 1 + 8)  # past the record's opcode and length
+            chunk = Chunk.read(ReadDataStream(self._file))
+            for record in _chunk_messages(chunk, validate_crcs):
+                if record.channel_id in channel_ids and start <= record.log_time <= end:
+                    pending.append(record)
+            horizon = chunks[k + 1].message_start_time if k + 1 < len(chunks) else None
+            pending.sort(key=lambda r: r.log_time)  # stable: equal stamps keep their write order
+            if horizon is None:
+                yield from pending
+                pending = []
+                continue
+            cut = 0
+            while cut < len(pending) and pending[cut].log_time < horizon:
+                cut += 1
+            yield from pending[:cut]
+            del pending[:cut]
+
     def verify(self) -> int:
         """Read and CRC-check every chunk; returns the number of messages. Raises CorruptEpisodeError."""
-        return sum(1 for _ in self.messages(decode=False))
+        return sum(1 for _ in self.messages(decode=False, validate_crcs=True))
 
     def aligned(
         self,

@@ -149,16 +149,16 @@ class TappedHand(_Tap, Hand):
     def read_state(self, timeout_s: float) -> HandState:
         return self._record(self._device.read_state(timeout_s))
 
-    def command(self, joint_positions: np.ndarray) -> None:
-        self._device.command(joint_positions)
+    def command(self, joint_positions: np.ndarray) -> np.ndarray | None:
+        return self._device.command(joint_positions)  # what the device applied (the recorder logs it)
 
 
 class TappedArm(_Tap, Arm):
     def read_state(self, timeout_s: float) -> ArmState:
         return self._record(self._device.read_state(timeout_s))
 
-    def command_tcp(self, tcp_pose: np.ndarray) -> None:
-        self._device.command_tcp(tcp_pose)
+    def command_tcp(self, tcp_pose: np.ndarray) -> np.ndarray | None:
+        return self._device.command_tcp(tcp_pose)
 
 
 def camera_stream(name: str) -> str:
@@ -219,7 +219,7 @@ class PolicyController(Controller):
         self.camera_name = camera_name
         self.config = config
         self._now = clock or process_clock.now_ns
-        self._period_ns = int(round(NS_PER_S / config.rate_hz))
+        self._period_ns = round(NS_PER_S / config.rate_hz)
         self._next_ns: int | None = None
         self._queue: list[tuple[np.ndarray, np.ndarray]] = []
         self.stats = PolicyControllerStats()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -61,6 +62,9 @@ class RecorderConfig:
     # Encoders and the writer run at this niceness so that on a busy 2-core machine the OS wakes the device loops
     # first: they stamp samples on receipt, so their wake-up latency is the recorded skew.
     background_niceness: int = 10
+    # A device loop woken by its sample still needs the GIL; Python hands it over only every switch interval (5 ms by
+    # default) while the writer runs Python code. A shorter interval bounds that wait, i.e. the stamp skew.
+    gil_switch_interval_s: float = 0.0005
     writer: WriterConfig = field(default_factory=WriterConfig)
 
 
@@ -382,6 +386,8 @@ class Recorder:
 
     # ---- lifecycle ---------------------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.config.gil_switch_interval_s > 0:
+            sys.setswitchinterval(self.config.gil_switch_interval_s)  # process-wide; see RecorderConfig
         self._started_ns = clock.now_ns()
         self._cpu_start = time.process_time()
         d = self.devices
