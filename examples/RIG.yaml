@@ -82,6 +82,7 @@ arm:
   operational_timeout_s: 30.0      # how long Enable() may take
   motion_timeout_s: 120.0          # how long homing / sensor zeroing may take
   command_rate_hz: 20.0            # TCP targets are streamed at this rate (5..30 Hz)
+  state_rate_hz: 100.0             # read_state() delivers arm states at this rate (the RDK caches only the newest)
   max_linear_vel: 0.2              # m/s, robot-side limit passed with every command
   max_angular_vel: 1.0             # rad/s, robot-side limit
   max_linear_acc: 0.2              # m/s^2, robot-side limit
