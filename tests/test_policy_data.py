@@ -4,13 +4,12 @@ sim-rig episodes (recorded once per module with `adaptac-collect record --rig si
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
+from episode_factory import record_sim_episodes
 import torch
 
 from adaptac_collect import codec, schema
@@ -33,7 +32,6 @@ from policy.data.tactile_features import (
 from policy.data_config import AugmentationConfig, DataConfig, NormalizationConfig
 from retarget.hand_model import LeapHandModel
 
-REPO = Path(__file__).resolve().parents[1]
 SIM = DataConfig().with_workspace("sim")
 EPISODE_SECONDS = 4
 
@@ -49,15 +47,7 @@ def rot(axis: str, degrees: float) -> np.ndarray:
 @pytest.fixture(scope="module")
 def episodes(tmp_path_factory) -> list[Path]:
     """Two real sim-rig episodes (scripted grasp), recorded in parallel."""
-    out = tmp_path_factory.mktemp("episodes")
-    paths = [out / f"sim_{k}.mcap" for k in range(2)]
-    procs = [subprocess.Popen([sys.executable, "-m", "adaptac_collect.cli", "record", "--rig", "sim", "--duration",
-                               str(EPISODE_SECONDS), "--output", str(p), "--quiet"], cwd=REPO,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for p in paths]
-    for proc in procs:
-        output, _ = proc.communicate(timeout=120)
-        assert proc.returncode == 0, output.decode()
-    return paths
+    return record_sim_episodes(tmp_path_factory.mktemp("episodes"), [f"sim_{k}" for k in range(2)], EPISODE_SECONDS)
 
 
 def copy_episode(src: Path, dst: Path, drop=(), edit=None) -> Path:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from episode_factory import record_sim_episodes
 import torch
 from test_policy_train import InMemorySamples, tiny_config
 
@@ -144,15 +145,7 @@ def test_actions_are_clamped_to_joint_limits_and_the_workspace(quick_checkpoint)
 @pytest.fixture(scope="module")
 def episodes(tmp_path_factory) -> list[Path]:
     """Two scripted sim-rig grasp episodes, recorded in parallel (real recorder, real MuJoCo)."""
-    out = tmp_path_factory.mktemp("episodes")
-    paths = [out / f"pick_{k}.mcap" for k in range(2)]
-    procs = [subprocess.Popen([sys.executable, "-m", "adaptac_collect.cli", "record", "--rig", "sim", "--duration",
-                               str(EPISODE_SECONDS), "--output", str(p), "--quiet"], cwd=REPO,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for p in paths]
-    for proc in procs:
-        output, _ = proc.communicate(timeout=120)
-        assert proc.returncode == 0, output.decode()
-    return paths
+    return record_sim_episodes(tmp_path_factory.mktemp("episodes"), [f"pick_{k}" for k in range(2)], EPISODE_SECONDS)
 
 
 def episode_overrides(episodes, cache: Path, out: Path) -> list[str]:
