@@ -33,7 +33,7 @@ class ViewConfig:
     episode_timeline: str = "episode_time"  # seconds since the episode start: what `trim --start/--end` takes
     # The depth view: every n-th frame, every n-th pixel. Full-resolution raw depth at 30 Hz is ~1 GB a minute, which
     # Rerun then holds in memory; half resolution keeps the view sharp enough to judge a demo.
-    depth_image_every: int = 1
+    depth_image_every: int = 2  # review needs depth at 15 Hz, not 30 (colour stays at full rate); --full-depth: all
     depth_image_stride: int = 2
     # The 3D point cloud back-projected from depth (coloured from the matching colour frame).
     pointcloud_rate_hz: float = 5.0
