@@ -41,6 +41,48 @@ from adaptac_collect.episode_writer import EpisodeWriter, WriterConfig
 _STOP = object()
 
 
+def _raise_thread_priority(realtime_priority: int) -> bool:
+    """Give the calling thread a real-time (SCHED_FIFO) priority, so the OS wakes it on time even when both cores are
+    busy encoding. Needs CAP_SYS_NICE (root, or `ulimit -r`); without it the thread keeps its normal priority."""
+    if realtime_priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))  # 0 = this thread on Linux
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def _drop_realtime_priority() -> None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+
+
+class _SpinGuard:
+    """A real-time thread must sleep most of the time. One that returns more than `max_rate_hz` samples a second
+    (a device read that never blocks, a replay played as fast as possible) goes back to normal priority, so it can't
+    starve the encoders and the writer."""
+
+    def __init__(self, realtime: bool, max_rate_hz: float):
+        self.realtime = realtime
+        self._max = max_rate_hz
+        self._window_start = time.monotonic()
+        self._count = 0
+
+    def tick(self) -> None:
+        if not self.realtime:
+            return
+        self._count += 1
+        now = time.monotonic()
+        if now - self._window_start >= 1.0:
+            if self._count / (now - self._window_start) > self._max:
+                _drop_realtime_priority()
+                self.realtime = False
+            self._window_start, self._count = now, 0
+
+
 def _lower_thread_priority(niceness: int) -> None:
     """Make the calling thread yield the CPU to the device loops (Linux: per-thread nice); no-op elsewhere."""
     if niceness <= 0 or not hasattr(os, "setpriority"):
@@ -62,6 +104,10 @@ class RecorderConfig:
     # Encoders and the writer run at this niceness so that on a busy 2-core machine the OS wakes the device loops
     # first: they stamp samples on receipt, so their wake-up latency is the recorded skew.
     background_niceness: int = 10
+    # Device loops ask for this SCHED_FIFO priority (1-99; 0 = off). They sleep almost all the time, so this costs the
+    # machine nothing, and a woken loop no longer waits for a core behind the encoders. Ignored without permission.
+    device_realtime_priority: int = 10
+    realtime_max_rate_hz: float = 2000.0  # a device loop reading faster than this drops back to normal priority
     # A device loop woken by its sample still needs the GIL; Python hands it over only every switch interval (5 ms by
     # default) while the writer runs Python code. A shorter interval bounds that wait, i.e. the stamp skew.
     gil_switch_interval_s: float = 0.0005
@@ -144,8 +190,13 @@ class Recorder:
         self.error: BaseException | None = None
         self.episode_path: Path | None = None
         self._last_stats_message = None
+        self.realtime_loops = {"granted": 0, "denied": 0}  # device loops that got / didn't get SCHED_FIFO
 
     # ---- bookkeeping -------------------------------------------------------------------------------------------
+    def _note_priority(self, granted: bool) -> None:
+        with self._lock:
+            self.realtime_loops["granted" if granted else "denied"] += 1
+
     def _counters(self, topic: str, device=None) -> StreamCounters:
         with self._lock:
             counters = self._streams.get(topic)
@@ -161,8 +212,12 @@ class Recorder:
 
     # ---- device loops ------------------------------------------------------------------------------------------
     def _device_loop(self, device, read: Callable, topic: str, to_messages: Callable) -> None:
+        realtime = _raise_thread_priority(self.config.device_realtime_priority)
+        self._note_priority(realtime)
+        guard = _SpinGuard(realtime, self.config.realtime_max_rate_hz)
         counters = self._counters(topic, device)
         while not self._stop.is_set():
+            guard.tick()
             try:
                 sample = read(self.config.read_timeout_s)
             except DeviceTimeout:
@@ -180,9 +235,13 @@ class Recorder:
                 self._enqueue(out_topic, message, sample.host_time_ns, sample.device_time_ns, out_counters)
 
     def _camera_loop(self, name: str, camera: Camera) -> None:
+        realtime = _raise_thread_priority(self.config.device_realtime_priority)
+        self._note_priority(realtime)
+        guard = _SpinGuard(realtime, self.config.realtime_max_rate_hz)
         counters = self._counters(schema.camera_color_topic(name), camera)
         frames = self._frame_queues[name]
         while not self._stop.is_set():
+            guard.tick()
             try:
                 frame = camera.read(self.config.read_timeout_s)
             except DeviceTimeout:
@@ -495,6 +554,7 @@ class Recorder:
             "total_dropped": str(sum(c.dropped + c.device_dropped() for c in streams)),
             "disconnected": ",".join(c.topic for c in streams if c.disconnected),
             "errors": "; ".join(f"{c.topic}: {c.errors} ({c.last_error})" for c in streams if c.errors),
+            "realtime_device_loops": f"{self.realtime_loops['granted']} granted, {self.realtime_loops['denied']} denied",
         }
 
     # ---- live view for progress --------------------------------------------------------------------------------

@@ -45,6 +45,7 @@ def bench_recorder(seconds: float, out_dir: Path) -> dict:
         topics = episode.topics()
         stats = list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message
         drops = sum(s.dropped + s.device_dropped for s in stats.streams)
+        realtime = (episode.end_record or {}).get("realtime_device_loops", "unknown")
         latency = {t: [] for t in SENSOR_TOPICS}
         for sample in episode.messages(list(SENSOR_TOPICS), decode=False):
             latency[sample.topic].append(sample.log_time_ns - sample.publish_time_ns)
@@ -52,7 +53,7 @@ def bench_recorder(seconds: float, out_dir: Path) -> dict:
     p99 = {t: float(np.percentile(v, 99)) / 1e6 for t, v in latency.items()}
     return {
         "seconds": wall, "cpu_cores": cpu / wall, "drops": drops, "mb_per_min": size_mb / wall * 60,
-        "size_mb": size_mb, "counts": {t: topics[t].count for t in SENSOR_TOPICS},
+        "size_mb": size_mb, "realtime": realtime, "counts": {t: topics[t].count for t in SENSOR_TOPICS},
         "rates": {t: topics[t].rate_hz for t in SENSOR_TOPICS},
         "worst_skew_ms": max(worst.values()), "worst_by_topic": worst, "p99_by_topic": p99,
     }
@@ -97,6 +98,7 @@ def main() -> None:
     print(f"{'CPU (cores)':34s} {r['cpu_cores']:12.2f} {'<= 1.0':>10s}")
     print(f"{'worst inter-stream skew (ms)':34s} {r['worst_skew_ms']:12.2f} {'<= 5':>10s}")
     print(f"{'MB per minute':34s} {r['mb_per_min']:12.0f} {'report':>10s}")
+    print(f"device loops with SCHED_FIFO priority: {r['realtime']} (denied = no CAP_SYS_NICE: skew then grows)")
     print(f"\n{'topic':24s} {'count':>7s} {'rate Hz':>8s} {'p99 skew ms':>12s} {'max skew ms':>12s}")
     for topic in SENSOR_TOPICS:
         print(f"{topic:24s} {r['counts'][topic]:7d} {r['rates'][topic]:8.2f} {r['p99_by_topic'][topic]:12.2f} "

@@ -252,3 +252,30 @@ def test_command_errors_are_recorded_and_the_control_loop_goes_on(tmp_path):
         assert "E-stop" in episode.end_record["errors"]
         summary = summarize(episode)
         assert "E-stop" in summary.errors["/arm/command"]
+
+
+def test_a_spinning_device_loop_gives_up_realtime_priority(tmp_path):
+    """The bursty tactile never blocks: its loop must not keep SCHED_FIFO (it would starve the writer)."""
+    import threading
+
+    from adaptac_collect import recorder as recorder_module
+
+    dropped_back = threading.Event()
+    original = recorder_module._drop_realtime_priority
+
+    def spy():
+        dropped_back.set()
+        original()
+
+    recorder_module._drop_realtime_priority = spy
+    try:
+        device = _BurstyTactile(200000)
+        info = new_episode_info("unit", "tester", build_synthetic_rig(SMALL))
+        recorder = Recorder(tmp_path / "spin.mcap", info, RigDevices(tactile=device), None,
+                            RecorderConfig(realtime_max_rate_hz=1000.0))
+        recorder.run(1.5)
+    finally:
+        recorder_module._drop_realtime_priority = original
+    if recorder.realtime_loops["granted"] == 0:
+        pytest.skip("this process may not use SCHED_FIFO (no CAP_SYS_NICE), so there is no priority to give up")
+    assert dropped_back.is_set()
