@@ -278,6 +278,7 @@ class SimRig:
         try:
             if self.config.camera_enabled:
                 self._renderer = self._make_renderer()  # EGL contexts are thread-bound: create it here
+                self._renderer.render(self.data)  # the first render is slow (context warm-up): not on the clock
             # Anchor the sim clock when stepping really begins (renderer creation takes ~0.1 s), so device stamps
             # equal host stamps while the rig keeps real time.
             self.start_ns = now_ns() - self._sim_ns
