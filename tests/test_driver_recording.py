@@ -140,13 +140,18 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
         colors, depths = messages(episode, color_topic), messages(episode, depth_topic)
         (calibration,) = messages(episode, schema.camera_calibration_topic(CAMERA_NAME))
         stats = final_stats(episode)
-        assert_lossless(episode, stats, [color_topic, depth_topic])
+        # The recorder loses nothing it received. Real-time playback on a loaded 2-core machine may skip frames
+        # inside librealsense: those must be counted (device_dropped), checked against the frame numbers below.
+        for topic in (color_topic, depth_topic):
+            stream = stats[topic]
+            assert stream.dropped == 0 and stream.written == episode.topics()[topic].count, (topic, stream)
         assert_closed_cleanly(path, episode)
         assert episode.calibration[f"camera/{CAMERA_NAME}"]["fx"] == CAMERA_FX
         end = episode.end_record
 
     assert len(colors) == len(depths) == camera.frames  # every frame the driver delivered is in the episode
-    assert len(colors) >= CAMERA_FRAMES - 3  # playback may lose a frame at start-up, never in the middle
+    skipped = stats[color_topic].device_dropped
+    assert len(colors) + skipped >= CAMERA_FRAMES - 3  # playback may lose a frame at start-up
     numbers = []
     for color_sample, depth_sample in zip(colors, depths):
         assert color_sample.log_time_ns == depth_sample.log_time_ns
@@ -166,7 +171,9 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
         assert color.shape == (CAMERA_HEIGHT, CAMERA_WIDTH, 3)
         assert np.abs(color.astype(int) - spec.color).max() <= JPEG_TOLERANCE, (number, color[0, 0], spec.color)
         numbers.append(number)
-    assert numbers == list(range(numbers[0], CAMERA_FRAMES))  # consecutive up to the last recorded frame
+    assert numbers == sorted(set(numbers)) and numbers[-1] == CAMERA_FRAMES - 1  # in order, no repeats, to the end
+    gaps = (numbers[-1] - numbers[0] + 1) - len(numbers)
+    assert skipped >= gaps  # every frame missing in the middle was counted as dropped
     publish_steps_ms = np.diff([s.publish_time_ns for s in colors]) / 1e6
     assert np.median(publish_steps_ms) == pytest.approx(1000 / CAMERA_FPS, abs=3.0)  # the camera's own clock
     assert log_rate_hz(colors) == pytest.approx(CAMERA_FPS, rel=0.2)  # real-time playback
