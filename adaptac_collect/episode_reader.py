@@ -294,7 +294,8 @@ class Episode:
         start = self.window_ns[0] if start_ns is None else max(start_ns, self.window_ns[0])
         end = self.window_ns[1] if end_ns is None else min(end_ns, self.window_ns[1])
         channels = self._summary.channels
-        wanted = {cid for cid, ch in channels.items() if topics is None or ch.topic in set(topics)}
+        topic_set = None if topics is None else set(topics)
+        wanted = {cid for cid, ch in channels.items() if topic_set is None or ch.topic in topic_set}
         try:
             for record in self._ordered_records(wanted, start, end, validate_crcs):
                 channel = channels[record.channel_id]

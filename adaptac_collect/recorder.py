@@ -216,6 +216,7 @@ class Recorder:
         self._note_priority(realtime)
         guard = _SpinGuard(realtime, self.config.realtime_max_rate_hz)
         counters = self._counters(topic, device)
+        stream_counters = {topic: counters}  # derived topics' counters, looked up once (not under the lock per sample)
         while not self._stop.is_set():
             guard.tick()
             try:
@@ -229,7 +230,9 @@ class Recorder:
             counters.received += 1
             for out_topic, message in to_messages(sample, counters):
                 # A derived message (/tf from an arm state) is counted, and dropped, on its own stream.
-                out_counters = counters if out_topic == topic else self._counters(out_topic)
+                out_counters = stream_counters.get(out_topic)
+                if out_counters is None:
+                    out_counters = stream_counters[out_topic] = self._counters(out_topic)
                 if out_counters is not counters:
                     out_counters.received += 1
                 self._enqueue(out_topic, message, sample.host_time_ns, sample.device_time_ns, out_counters)
