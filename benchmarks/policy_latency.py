@@ -6,7 +6,8 @@ structure of a cropped RGB-D cloud):
 - the visual readout (encoder + tokens + transformer),
 - one full ``predict_action`` call (vision, tactile GAT, 20-step DDIM future-force head, fusion, 20-step DDIM
   action head) = the per-step latency of the 5 Hz control loop,
-- each part of it, and the process's peak resident memory.
+- each part of it, the same step with the oneDNN fast paths off (PyTorch's stock CPU kernels; the anchor, as a
+  ratio), and the process's peak resident memory.
 
     python benchmarks/policy_latency.py            # full-size AdapTac ("ours"), 20k voxels
     python benchmarks/policy_latency.py --quick    # tiny config, a few repeats (smoke run)
@@ -36,13 +37,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from policy import VARIANTS, policy_config  # noqa: E402
 from policy.models import AdapTacPolicy, collate  # noqa: E402
 from policy.models.batch import cloud_of  # noqa: E402
-from policy.sparse import SPARSE_BACKENDS, voxelize  # noqa: E402
+from policy.sparse import SPARSE_BACKENDS, fast_ops, voxelize  # noqa: E402
 
 VOXEL_SIZE_M = 0.005  # AdapTac's voxel size
 WORKSPACE_M = (0.65, 0.5, 0.5)  # AdapTac's camera-frame crop extent
 TABLE_HEIGHT_M = 0.45
 BOXES = 6
 SURFACE_POINTS_PER_VOXEL = 6  # oversampling so every surface voxel is hit
+STEP_GOAL_MS = 150.0  # issue 5: one control step on CPU (the 5 Hz loop has 200 ms)
+STOCK_ROW = "predict_action, fast paths off (stock kernels)"
 
 
 @dataclass
@@ -153,6 +156,8 @@ def main(argv: list[str] | None = None) -> dict:
             lambda: model.action_head.sample(condition), repeats, warmup
         )
         results["predict_action (full step)"] = measure(lambda: model.predict_action(obs), repeats, warmup)
+        with fast_ops.disabled():  # the anchor: the same model on PyTorch's stock CPU kernels
+            results[STOCK_ROW] = measure(lambda: model.predict_action(obs), repeats, warmup)
         encoded = model.vision.backbone(cloud_of(obs))
     load_after = os.getloadavg()[0]
     params = sum(p.numel() for p in model.parameters())
@@ -180,6 +185,16 @@ def main(argv: list[str] | None = None) -> dict:
     print("| part | median ms | min ms | p90 ms |\n|---|---|---|---|")
     for name, timing in results.items():
         print(timing.row(name))
+    step, stock = results["predict_action (full step)"].median_ms, results[STOCK_ROW].median_ms
+    report["step_vs_stock_kernels"] = step / stock
+    print(
+        f"one control step {step:.1f} ms = {step / stock:.2f}x the stock kernels' {stock:.1f} ms; "
+        + (
+            f"goal <= {STEP_GOAL_MS:.0f} ms: {'met' if step <= STEP_GOAL_MS else 'missed'}"
+            if report["size"] == "full"
+            else f"(the {STEP_GOAL_MS:.0f} ms goal is for the full size)"
+        )
+    )
     print(f"peak RSS {report['peak_rss_MiB']:.0f} MiB (before building the model: {rss_before_model:.0f} MiB)")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2))

@@ -33,10 +33,11 @@ from policy.models import (
     collate,
     tactile_edge_index,
 )
+from policy.models.attention import MultiheadAttention
 from policy.models.ema import ema_decay
 from policy.models.tactile import GATLayer
-from policy.models.vision import SparsePositionalEncoding, VisualEncoder, tokenize
-from policy.sparse import SparseTensor, voxelize
+from policy.models.vision import ReadoutTransformer, SparsePositionalEncoding, VisualEncoder, tokenize
+from policy.sparse import SparseTensor, fast_ops, voxelize
 
 TINY = policy_config("ours", size="tiny")
 
@@ -259,6 +260,59 @@ def test_force_transformer_is_causal_and_prepared_sampling_equals_plain_forward(
     prepared = den.prepare(cond, steps)
     for i, step in enumerate(steps):
         torch.testing.assert_close(den.denoise(x, prepared[i]), den(x, step.expand(2), cond), rtol=1e-5, atol=1e-5)
+
+
+def test_multihead_attention_is_torchs_with_the_same_parameters_and_results(monkeypatch):
+    monkeypatch.setattr(fast_ops, "PACKED_MIN_WEIGHT_ELEMENTS", 0)  # the packed path for these small projections
+    torch.manual_seed(0)
+    stock = torch.nn.MultiheadAttention(32, 4, batch_first=True)
+    torch.manual_seed(0)
+    ours = MultiheadAttention(32, 4)
+    assert stock.state_dict().keys() == ours.state_dict().keys()
+    for key, value in stock.state_dict().items():  # same initialisation, draw for draw
+        torch.testing.assert_close(ours.state_dict()[key], value)
+    stock.eval(), ours.eval()
+    x, memory = torch.randn(2, 6, 32), torch.randn(2, 9, 32)
+    padding = torch.zeros(2, 9, dtype=torch.bool)
+    padding[0, 5:] = True
+    for mode in (torch.inference_mode, torch.enable_grad):
+        with mode():
+            torch.testing.assert_close(ours(x, x, memory[:, :6]), stock(x, x, memory[:, :6])[0], rtol=1e-5, atol=1e-5)
+            expected = stock(x, memory + 1, memory, key_padding_mask=padding)[0]
+            torch.testing.assert_close(
+                ours(x, memory + 1, memory, key_padding_mask=padding), expected, rtol=1e-5, atol=1e-5
+            )
+
+
+def _dropout_free(module: torch.nn.Module) -> torch.nn.Module:
+    for m in module.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0
+        if isinstance(m, MultiheadAttention) or hasattr(m, "dropout") and isinstance(m.dropout, float):
+            m.dropout = 0.0
+    return module
+
+
+def test_full_size_heads_and_readout_fast_inference_equals_the_training_computation():
+    """Eval under inference_mode takes the packed / fused / module-call-free paths; train mode with gradients
+    (dropout off) takes the stock ones. They must agree for the full-size shapes the benchmark times."""
+    torch.manual_seed(0)
+    full = policy_config("ours", size="full")
+    unet = _dropout_free(ConditionalUnet1D(25, full.condition_dim, full.action_head))
+    x, t, cond = torch.randn(1, full.action_head.horizon, 25), torch.tensor([37]), torch.randn(1, full.condition_dim)
+    cases = [(unet, (x, t, cond))]
+    fh = full.force_head
+    den = _dropout_free(TransformerDenoiser(3, fh.future_horizon, 1024, 1, fh))
+    cases.append((den, (torch.randn(1, fh.future_horizon, 3), torch.tensor([61]), torch.randn(1, 1, 1024))))
+    readout = _dropout_free(ReadoutTransformer(full.vision.readout))
+    padding = torch.zeros(1, 22, dtype=torch.bool)
+    padding[0, 19:] = True
+    cases.append((readout, (torch.randn(1, 22, 512), torch.randn(1, 22, 512), padding)))
+    for module, args in cases:
+        reference = module.train()(*args).detach()
+        with torch.inference_mode():
+            fast = module.eval()(*args)
+        torch.testing.assert_close(fast, reference, rtol=1e-4, atol=1e-4)
 
 
 class CountingDenoiser(torch.nn.Module):

@@ -318,7 +318,13 @@ def test_combining_tensors_with_different_coordinates_fails():
         SparseConv3d(3, 2)(a)
 
 
-def test_cpu_inference_fast_paths_equal_stock_modules():
+@pytest.fixture
+def packed_everywhere(monkeypatch):
+    """Small test layers take the packed path too (by default it starts at 256 x 256 weights)."""
+    monkeypatch.setattr(fast_ops, "PACKED_MIN_WEIGHT_ELEMENTS", 0)
+
+
+def test_cpu_inference_fast_paths_equal_stock_modules(packed_everywhere):
     torch.manual_seed(0)
     for stock, fast, x in [
         (torch.nn.Linear(40, 24), fast_ops.Linear(40, 24), torch.randn(7, 40)),
@@ -333,6 +339,71 @@ def test_cpu_inference_fast_paths_equal_stock_modules():
         out = fast(x.requires_grad_(True))
         out.sum().backward()
         assert x.grad is not None
+
+
+@pytest.mark.parametrize("activation, reference", [("relu", F.relu), ("gelu", F.gelu)])
+def test_fused_activation_equals_activation_of_the_product(activation, reference, packed_everywhere):
+    torch.manual_seed(0)
+    layer, x = fast_ops.Linear(40, 24), torch.randn(2, 7, 40) * 3
+    expected = reference(F.linear(x, layer.weight, layer.bias))
+    with torch.inference_mode():
+        torch.testing.assert_close(layer.forward_activated(x, activation), expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(layer.forward_activated(x, activation), expected)  # stock path (grad mode)
+
+
+def _layers_with_inputs():
+    return [
+        (fast_ops.Linear(40, 24), torch.randn(7, 40)),
+        (fast_ops.Conv1d(16, 32, 5, padding=2), torch.randn(2, 16, 10)),
+        (fast_ops.ConvTranspose1d(16, 8, 4, 2, 1), torch.randn(2, 16, 5)),
+    ]
+
+
+def _stock(layer, x):
+    """The stock module's result for the layer's current parameters (gradient mode: no fast path)."""
+    return type(layer).__mro__[1].forward(layer, x).detach()
+
+
+def test_packed_weights_follow_every_kind_of_parameter_update(packed_everywhere):
+    """The packed copy is rebuilt after an optimiser step, load_state_dict and an EMA-style foreach lerp."""
+    torch.manual_seed(0)
+    for layer, x in _layers_with_inputs():
+        with torch.no_grad():
+            torch.testing.assert_close(layer(x), _stock(layer, x), rtol=1e-5, atol=1e-5)  # packs the weight
+        layer(x.requires_grad_(True)).square().sum().backward()
+        torch.optim.SGD(layer.parameters(), lr=0.5).step()
+        x = x.detach()
+        with torch.no_grad():
+            torch.testing.assert_close(layer(x), _stock(layer, x), rtol=1e-5, atol=1e-5)
+        other = {k: torch.randn_like(v) for k, v in layer.state_dict().items()}
+        layer.load_state_dict(other)
+        with torch.inference_mode():
+            torch.testing.assert_close(layer(x), _stock(layer, x), rtol=1e-5, atol=1e-5)
+        with torch.no_grad():
+            params = list(layer.parameters())
+            torch._foreach_lerp_(params, [torch.zeros_like(p) for p in params], 0.5)
+            torch.testing.assert_close(layer(x), _stock(layer, x), rtol=1e-5, atol=1e-5)
+
+
+def test_packed_layers_copy_pickle_and_work_when_built_under_inference_mode(packed_everywhere):
+    import copy
+    import pickle
+
+    torch.manual_seed(0)
+    for layer, x in _layers_with_inputs():
+        with torch.no_grad():
+            expected = layer(x)
+        for clone in (copy.deepcopy(layer), pickle.loads(pickle.dumps(layer))):
+            with torch.no_grad():
+                torch.testing.assert_close(clone(x), expected)
+            clone.weight.data.mul_(2)  # the clone packs its own weight; the original's cache is untouched
+            with torch.no_grad():
+                torch.testing.assert_close(layer(x), expected)
+    with torch.inference_mode():  # inference tensors have no version counter: the unpacked oneDNN path serves them
+        layer, x = fast_ops.Linear(40, 24), torch.randn(7, 40)
+        torch.testing.assert_close(layer(x), F.linear(x, layer.weight, layer.bias), rtol=1e-5, atol=1e-5)
+        layer.weight.mul_(2)
+        torch.testing.assert_close(layer(x), F.linear(x, layer.weight, layer.bias), rtol=1e-5, atol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------------ spconv
@@ -357,3 +428,25 @@ def test_spconv_backend_matches_plain_backend(kernel_stride):
 def test_unknown_backend_is_rejected():
     with pytest.raises(ValueError, match="unknown sparse backend"):
         SparseConv3d(3, 4, backend="minkowski")
+
+
+def test_fast_paths_can_be_switched_off_and_small_layers_keep_the_stock_gemm(monkeypatch):
+    large, small = fast_ops.Linear(256, 256), fast_ops.Linear(40, 24)
+    x, x_small = torch.randn(7, 256), torch.randn(7, 40)
+    calls = []
+    real = torch.ops.mkldnn._linear_pointwise
+
+    def counting(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(torch.ops.mkldnn, "_linear_pointwise", counting)
+    with torch.no_grad():
+        with fast_ops.disabled():
+            assert not fast_ops.fast_path(x, large.weight)
+            large(x)
+        assert calls == []
+        small(x_small)  # below PACKED_MIN_WEIGHT_ELEMENTS: oneDNN's per-call cost would dominate
+        assert calls == []
+        large(x)
+    assert len(calls) == (1 if fast_ops.ONEDNN_PACKING_AVAILABLE else 0)

@@ -43,7 +43,10 @@ class Conv1dBlock(nn.Module):
         )
 
     def forward(self, x):
-        return self.block(x)
+        if self.training:
+            return self.block(x)
+        conv, norm, _ = self.block  # the same three modules, called directly (module-call overhead at batch 1)
+        return F.mish(F.group_norm(conv(x), norm.num_groups, norm.weight, norm.bias, norm.eps))
 
 
 class ConditionalResidualBlock1D(nn.Module):
@@ -63,7 +66,7 @@ class ConditionalResidualBlock1D(nn.Module):
         out = self.block1(x)
         film = film[..., None]
         if self.predict_scale:
-            out = film[:, : self.out_ch] * out + film[:, self.out_ch :]
+            out = torch.addcmul(film[:, self.out_ch :], film[:, : self.out_ch], out)
         else:
             out = out + film
         return self.block2(out) + self.residual(x)
@@ -169,11 +172,22 @@ class _PreNormDecoderLayer(nn.Module):
         return out.transpose(1, 2).reshape(b, n, h * hd)
 
     def forward(self, x, memory_kv, self_mask, memory_mask):
+        """Masks: boolean (True = may attend) or additive float. In eval the dropouts are skipped (this runs 20
+        times per head per control step, where each module call counts)."""
         q, k, v = self.qkv(self.norm1(x)).chunk(3, dim=-1)
-        x = x + self.drop1(self.self_out(self._attend(self._split(q), self._split(k), self._split(v), self_mask)))
+        attended = self.self_out(self._attend(self._split(q), self._split(k), self._split(v), self_mask))
+        x = x + (self.drop1(attended) if self.training else attended)
         q = self._split(self.cross_q(self.norm2(x)))
-        x = x + self.drop2(self.cross_out(self._attend(q, *memory_kv, memory_mask)))
-        return x + self.drop3(self.ff(self.norm3(x)))
+        attended = self.cross_out(self._attend(q, *memory_kv, memory_mask))
+        x = x + (self.drop2(attended) if self.training else attended)
+        if self.training:
+            return x + self.drop3(self.ff(self.norm3(x)))
+        return x + fast_ops.feed_forward(self.ff, self.norm3(x), "gelu")
+
+
+def _additive(allowed: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Boolean "may attend" mask -> 0 / -inf additive mask."""
+    return torch.zeros(allowed.shape, dtype=dtype, device=allowed.device).masked_fill_(~allowed, float("-inf"))
 
 
 class TransformerDenoiser(nn.Module):
@@ -226,8 +240,9 @@ class TransformerDenoiser(nn.Module):
 
     def denoise(self, sample: torch.Tensor, memory_kv: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         n = sample.shape[1]
-        self_mask = None if self.self_mask is None else self.self_mask[:n, :n]
-        memory_mask = None if self.memory_mask is None else self.memory_mask[:n]
+        # Additive float masks, built once per call: boolean masks make every attention call convert them.
+        self_mask = None if self.self_mask is None else _additive(self.self_mask[:n, :n], sample.dtype)
+        memory_mask = None if self.memory_mask is None else _additive(self.memory_mask[:n], sample.dtype)
         x = self.drop(self.input_emb(sample) + self.pos_emb[:, :n])
         for layer, kv in zip(self.layers, memory_kv):
             x = layer(x, kv, self_mask, memory_mask)

@@ -6,7 +6,8 @@ import torch
 from torch import nn
 
 from policy.config import ReadoutConfig, SparseEncoderConfig, VisionConfig
-from policy.sparse import SparseBatchNorm, SparseConv3d, SparsePool3d, SparseReLU, SparseTensor
+from policy.models.attention import MultiheadAttention
+from policy.sparse import SparseBatchNorm, SparseConv3d, SparsePool3d, SparseReLU, SparseTensor, fast_ops
 
 
 class SparseBasicBlock(nn.Module):
@@ -127,20 +128,24 @@ def tokenize(
     return tokens, positions, padding
 
 
+def _feed_forward(d: int, hidden: int, dropout: float) -> nn.Sequential:
+    return nn.Sequential(fast_ops.Linear(d, hidden), nn.ReLU(), nn.Dropout(dropout), fast_ops.Linear(hidden, d))
+
+
 class _EncoderLayer(nn.Module):
     """DETR post-norm encoder layer: positions are added to queries and keys at every layer."""
 
     def __init__(self, d: int, heads: int, ff: int, dropout: float):
         super().__init__()
-        self.attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
-        self.ff = nn.Sequential(nn.Linear(d, ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ff, d))
+        self.attn = MultiheadAttention(d, heads, dropout)
+        self.ff = _feed_forward(d, ff, dropout)
         self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop1, self.drop2 = nn.Dropout(dropout), nn.Dropout(dropout)
 
     def forward(self, src, pos, padding):
         qk = src + pos
-        src = self.norm1(src + self.drop1(self.attn(qk, qk, src, key_padding_mask=padding, need_weights=False)[0]))
-        return self.norm2(src + self.drop2(self.ff(src)))
+        src = self.norm1(src + self.drop1(self.attn(qk, qk, src, key_padding_mask=padding)))
+        return self.norm2(src + self.drop2(fast_ops.feed_forward(self.ff, src, "relu")))
 
 
 class _DecoderLayer(nn.Module):
@@ -148,18 +153,18 @@ class _DecoderLayer(nn.Module):
 
     def __init__(self, d: int, heads: int, ff: int, dropout: float):
         super().__init__()
-        self.self_attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
-        self.ff = nn.Sequential(nn.Linear(d, ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ff, d))
+        self.self_attn = MultiheadAttention(d, heads, dropout)
+        self.cross_attn = MultiheadAttention(d, heads, dropout)
+        self.ff = _feed_forward(d, ff, dropout)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop1, self.drop2, self.drop3 = nn.Dropout(dropout), nn.Dropout(dropout), nn.Dropout(dropout)
 
     def forward(self, tgt, query_pos, memory, pos, padding):
         q = tgt + query_pos
-        tgt = self.norm1(tgt + self.drop1(self.self_attn(q, q, tgt, need_weights=False)[0]))
-        cross = self.cross_attn(tgt + query_pos, memory + pos, memory, key_padding_mask=padding, need_weights=False)[0]
+        tgt = self.norm1(tgt + self.drop1(self.self_attn(q, q, tgt)))
+        cross = self.cross_attn(tgt + query_pos, memory + pos, memory, key_padding_mask=padding)
         tgt = self.norm2(tgt + self.drop2(cross))
-        return self.norm3(tgt + self.drop3(self.ff(tgt)))
+        return self.norm3(tgt + self.drop3(fast_ops.feed_forward(self.ff, tgt, "relu")))
 
 
 class ReadoutTransformer(nn.Module):
