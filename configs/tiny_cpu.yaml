@@ -1,5 +1,5 @@
 # A tiny AdapTac ("ours", tiny widths) that trains on a 2-core CPU in about a minute on sim-rig episodes:
-#   adaptac-collect record --rig sim --duration 6 --out episodes --task pick      (two or more times)
+#   adaptac-collect record --rig sim --duration 5.2 --out episodes --task pick      (two or more times)
 #   adaptac-train --config configs/tiny_cpu.yaml data.dataset_root=episodes/pick
 #   adaptac-collect run-policy --rig sim --checkpoint runs/tiny_cpu/checkpoints/last.pt --duration 10
 # It departs from the paper recipe (configs/ours.yaml) where a short CPU run needs it; measured on two 6 s scripted

@@ -55,8 +55,11 @@ def cmd_pretrain_tactile(args) -> int:
 
 
 # ---- run-policy ----------------------------------------------------------------------------------------------------
-def _build_rig(args, hand_side: str):
-    """-> (Rig, RecorderConfig). The sim rig gets the policy's hand side."""
+def _build_rig(args, hand_side: str, rollout: int):
+    """-> (Rig, RecorderConfig). The sim rig gets the policy's hand side and seed ``sim.seed + rollout`` (the seed
+    draws the object jitter, so repeated rollouts see different placements where jitter is configured)."""
+    import dataclasses
+
     from adaptac_collect import config_io, rigs
     from adaptac_collect.record_config import RecordConfig
     from adaptac_collect.recorder import RecorderConfig
@@ -66,34 +69,36 @@ def _build_rig(args, hand_side: str):
     data = config_io.load_file(args.config) if args.config else {}
     data = config_io.apply_overrides(data, args.set or [])
     config = config_io.from_dict(RecordConfig, data).with_hand(hand_side)
-    return rigs.build_sim_rig(config.sim), config.recorder
+    sim = dataclasses.replace(config.sim, seed=config.sim.seed + rollout)
+    return rigs.build_sim_rig(sim), config.recorder
 
 
-def cmd_run_policy(args) -> int:
+def _rollout_path(args, rollout: int, info) -> Path:
+    from adaptac_collect.rigs import episode_path_for
+
+    if not args.output:
+        return episode_path_for(args.out, args.task, info)
+    path = Path(args.output)
+    if args.rollouts == 1:
+        return path
+    return path.with_name(f"{path.name.removesuffix('.mcap')}_{rollout:03d}.mcap")
+
+
+def _run_rollout(args, policy, rollout: int, stop: threading.Event) -> dict | int:
+    """One closed-loop rollout, recorded as an episode. -> its result dict, or an exit code on failure."""
     from adaptac_collect.config_io import ConfigError
     from adaptac_collect.devices.base import DeviceError
     from adaptac_collect.episode_reader import Episode
     from adaptac_collect.episode_summary import format_summary, summarize
     from adaptac_collect.policy_controller import LatestSamples, PolicyController, PolicyControllerConfig, tap_devices
     from adaptac_collect.recorder import Recorder
-    from adaptac_collect.rigs import episode_path_for, new_episode_info
-    from policy.inference import InferenceConfig, Policy
-    from policy.training.checkpoint import CheckpointError
+    from adaptac_collect.rigs import new_episode_info
 
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
     try:
-        inference = InferenceConfig(replan_every=args.replan_every, ensemble=args.ensemble, seed=args.seed,
-                                    use_ema=not args.no_ema)
-        policy = Policy.load(args.checkpoint, device=args.device, config=inference)
-    except (CheckpointError, ValueError, RuntimeError) as exc:
-        return _fail(str(exc))
-    try:
-        rig, recorder_config = _build_rig(args, policy.hand_side)
+        rig, recorder_config = _build_rig(args, policy.hand_side, rollout)
     except (ConfigError, FileNotFoundError, ValueError, DeviceError) as exc:
         return _fail(str(exc))
+    monitor = None
     try:
         if rig.hand_side != policy.hand_side:
             raise ValueError(f"the policy drives a {policy.hand_side} hand but the rig has a {rig.hand_side} hand")
@@ -104,22 +109,20 @@ def cmd_run_policy(args) -> int:
                              f"{sorted(cameras)}")
         latest = LatestSamples()
         devices = tap_devices(rig.devices, latest)
+        if rig.name == "sim" and args.lift_check_cm > 0:
+            from adaptac_collect.sim.task_check import LiftCheckConfig, LiftMonitor
+
+            lift_config = LiftCheckConfig(object_name=args.lift_object, lift_threshold_m=args.lift_check_cm / 100,
+                                          hold_s=args.lift_hold_s)
+            monitor = LiftMonitor(rig.handle, lift_config)
     except ValueError as exc:
         rig.close()
         return _fail(str(exc))
     controller = PolicyController(policy, latest, devices.cameras[camera_name], camera_name,
                                   PolicyControllerConfig(rate_hz=args.rate))
     info = new_episode_info(args.task, args.operator, rig)
-    path = Path(args.output) if args.output else episode_path_for(args.out, args.task, info)
+    path = _rollout_path(args, rollout, info)
     robot = {**rig.robot, "policy_checkpoint": str(Path(args.checkpoint).resolve()), "policy_variant": policy.name}
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-        signal.signal(signum, signal.SIG_DFL)
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     try:
         recorder = Recorder(path, info, devices, controller, recorder_config, calibration=rig.calibration,
                             robot=robot, hand_model_urdf=rig.hand_model_urdf, static_transforms=rig.static_transforms)
@@ -130,25 +133,83 @@ def cmd_run_policy(args) -> int:
     if not args.quiet:
         print(f"running {policy.name} from {args.checkpoint} on the {rig.name} rig at {args.rate:g} Hz, recording "
               f"{path}" + (f" for {args.duration:g} s" if math.isfinite(duration) else " until Ctrl-C"), flush=True)
+    if monitor is not None:
+        monitor.start()
     try:
         episode_path = recorder.run(duration, stop_event=stop)
     except (RuntimeError, DeviceError, ValueError) as exc:
         return _fail(str(exc))
     finally:
+        lift = monitor.stop() if monitor is not None else None
         rig.close()
     with Episode(episode_path) as episode:
         print(format_summary(summarize(episode)))
     s = controller.stats
     line = (f"policy: {s.decisions} plans, {s.actions_sent} actions sent, {s.waiting_ticks} ticks waiting for "
             f"streams, {s.stale_ticks} stale")
+    result: dict = {"episode": str(episode_path), "plans": s.decisions, "actions_sent": s.actions_sent}
     if s.decision_seconds:
-        line += f", plan time mean {1e3 * sum(s.decision_seconds) / len(s.decision_seconds):.0f} ms"
+        mean_ms = 1e3 * sum(s.decision_seconds) / len(s.decision_seconds)
+        line += f", plan time mean {mean_ms:.0f} ms"
+        result["plan_ms_mean"] = mean_ms
     if s.attention:
         mean = sum(s.attention) / len(s.attention)
         line += f", attention visual {mean[0]:.2f} / tactile {mean[1]:.2f}"
+        result["attention_mean"] = [float(mean[0]), float(mean[1])]
     print(line)
+    if lift is not None:
+        print(lift.describe(monitor.config))
+        result.update(success=lift.success, max_lift_m=lift.max_lift_m, longest_hold_s=lift.longest_hold_s,
+                      object=lift.object_name)
     if s.decisions == 0:
         return _fail("the policy never acted (no complete observation arrived); check the devices")
+    return result
+
+
+def cmd_run_policy(args) -> int:
+    import json
+
+    from policy.inference import InferenceConfig, Policy
+    from policy.training.checkpoint import CheckpointError
+
+    if args.rollouts < 1:
+        return _fail(f"--rollouts must be >= 1, got {args.rollouts}")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        inference = InferenceConfig(replan_every=args.replan_every, ensemble=args.ensemble, seed=args.seed,
+                                    use_ema=not args.no_ema)
+        policy = Policy.load(args.checkpoint, device=args.device, config=inference)
+    except (CheckpointError, ValueError, RuntimeError) as exc:
+        return _fail(str(exc))
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        stop.set()
+        signal.signal(signum, signal.SIG_DFL)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    results = []
+    for rollout in range(args.rollouts):
+        if stop.is_set():
+            break
+        outcome = _run_rollout(args, policy, rollout, stop)
+        if isinstance(outcome, int):
+            return outcome
+        results.append(outcome)
+    checked = [r for r in results if "success" in r]
+    summary = {"checkpoint": str(Path(args.checkpoint).resolve()), "variant": policy.name, "rollouts": results}
+    if checked:
+        successes = sum(r["success"] for r in checked)
+        summary["success_rate"] = successes / len(checked)
+        if len(results) > 1:
+            print(f"success rate {successes}/{len(checked)} = {100 * successes / len(checked):.0f} %")
+    if args.results:
+        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.results).write_text(json.dumps(summary, indent=2))
     return 0
 
 
@@ -199,5 +260,12 @@ def register(sub) -> None:
     run.add_argument("--seed", type=int, default=0, help="diffusion sampling seed")
     run.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
     run.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    run.add_argument("--rollouts", type=int, default=1,
+                     help="rollouts in a row, one episode each; the sim rig's seed advances by one per rollout")
+    run.add_argument("--lift-check-cm", dest="lift_check_cm", type=float, default=3.0,
+                     help="sim: success = the object held this high above its rest for --lift-hold-s (0: no check)")
+    run.add_argument("--lift-hold-s", dest="lift_hold_s", type=float, default=0.4)
+    run.add_argument("--lift-object", dest="lift_object", help="sim: object of the check (default: the first)")
+    run.add_argument("--results", help="write the rollouts' results and success rate to this JSON file")
     run.add_argument("--quiet", action="store_true")
     run.set_defaults(func=cmd_run_policy)

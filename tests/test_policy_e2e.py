@@ -261,6 +261,35 @@ def test_run_policy_closes_the_loop_on_the_sim_and_records_attention(trained, tm
 
 
 @pytest.mark.slow
+def test_run_policy_rollouts_report_the_lift_check_and_a_success_rate(trained, tmp_path):
+    import json
+
+    out, results = tmp_path / "eval.mcap", tmp_path / "eval" / "results.json"
+    proc = run(["-m", "adaptac_collect.cli", "run-policy", "--rig", "sim", "--checkpoint",
+                str(trained / "run" / "checkpoints" / "last.pt"), "--duration", "2", "--output", str(out),
+                "--rollouts", "2", "--results", str(results), "--quiet", "--threads", "1",
+                "--set", "sim.object_position_jitter_m=0.02"])
+    assert proc.stdout.count("task: ") == 2 and "success rate " in proc.stdout
+    report = json.loads(results.read_text())
+    assert [Path(r["episode"]).name for r in report["rollouts"]] == ["eval_000.mcap", "eval_001.mcap"]
+    assert 0.0 <= report["success_rate"] <= 1.0
+    for r in report["rollouts"]:
+        assert isinstance(r["success"], bool) and r["object"] == "cylinder" and r["plans"] >= 1
+        with Episode(r["episode"]) as episode:
+            assert episode.info.operator == "policy"
+    # The sim seed advances per rollout: the jittered object starts elsewhere in the second one.
+    firsts = []
+    for r in report["rollouts"]:
+        with Episode(r["episode"]) as episode:
+            firsts.append(next(iter(episode.messages([schema.camera_depth_topic("main")]))).message)
+    assert bytes(firsts[0].data) != bytes(firsts[1].data)
+    failed = subprocess.run([sys.executable, "-m", "adaptac_collect.cli", "run-policy", "--rig", "sim",
+                             "--checkpoint", str(trained / "run" / "checkpoints" / "last.pt"), "--rollouts", "0"],
+                            cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
+    assert failed.returncode == 1 and "--rollouts must be >= 1" in failed.stderr
+
+
+@pytest.mark.slow
 def test_pretrain_tactile_on_the_episodes_gives_an_encoder_the_policy_loads(trained, episodes, tmp_path):
     import json
 
@@ -290,3 +319,20 @@ def test_training_runs_under_torchrun_with_two_cpu_ranks(trained, episodes, tmp_
          "batch_size=4", "--quiet"], timeout=300)
     state = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=True)
     assert state["world_size"] == 2 and state["global_batch"] == 8 and state["step"] == 3
+
+
+@pytest.mark.slow
+def test_closed_loop_benchmark_runs_end_to_end(tmp_path, monkeypatch):
+    """Smoke run of benchmarks/policy_closed_loop.py (tiny settings; its figures are in BENCHMARKS.md)."""
+    import importlib.util
+
+    path = REPO / "benchmarks" / "policy_closed_loop.py"
+    spec = importlib.util.spec_from_file_location("policy_closed_loop", path)
+    bench = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "policy_closed_loop", bench)
+    spec.loader.exec_module(bench)
+    report = bench.main(["--demos", "2", "--steps", "20", "--rollouts", "1", "--rollout-seconds", "2",
+                         "--workdir", str(tmp_path), "--json", str(tmp_path / "closed_loop.json")])
+    assert len(report["policy"]) == 1 and len(report["demonstrator"]) == 1
+    assert report["demonstrator"][0]["max_lift_m"] < 0.01  # 2 s of the scripted cycle is still reaching
+    assert (tmp_path / "closed_loop.json").is_file() and len(list((tmp_path / "demos").glob("*.mcap"))) == 2

@@ -364,13 +364,15 @@ class SimRig:
     def tcp_pose(self) -> np.ndarray:
         """(7,) measured TCP (hand flange) pose x, y, z, qw, qx, qy, qz in the base frame."""
         b = self.index.tcp_body
-        return np.concatenate([self.data.xpos[b], self.data.xquat[b]])
+        with self._lock:  # a consistent pose while the physics thread steps
+            return np.concatenate([self.data.xpos[b], self.data.xquat[b]])
 
     def object_pose(self, name: str) -> np.ndarray:
         if name not in self.index.object_bodies:
             raise KeyError(f"no object {name!r}; objects: {sorted(self.index.object_bodies)}")
         b = self.index.object_bodies[name]
-        return np.concatenate([self.data.xpos[b], self.data.xquat[b]])
+        with self._lock:
+            return np.concatenate([self.data.xpos[b], self.data.xquat[b]])
 
     def contact_force_on_pad(self, pad_name: str) -> np.ndarray:
         """(3,) world-frame total contact force on one pad, from the current contacts."""
