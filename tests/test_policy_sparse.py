@@ -383,6 +383,10 @@ def test_packed_weights_follow_every_kind_of_parameter_update(packed_everywhere)
             params = list(layer.parameters())
             torch._foreach_lerp_(params, [torch.zeros_like(p) for p in params], 0.5)
             torch.testing.assert_close(layer(x), _stock(layer, x), rtol=1e-5, atol=1e-5)
+            layer.weight = torch.nn.Parameter(torch.randn_like(layer.weight))  # a new parameter object
+            torch.testing.assert_close(layer(x), _stock(layer, x), rtol=1e-5, atol=1e-5)
+            layer.weight.data = torch.randn_like(layer.weight)  # new storage, same object
+            torch.testing.assert_close(layer(x), _stock(layer, x), rtol=1e-5, atol=1e-5)
 
 
 def test_packed_layers_copy_pickle_and_work_when_built_under_inference_mode(packed_everywhere):

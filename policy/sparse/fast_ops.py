@@ -18,6 +18,7 @@ they are the stock modules. Results equal the stock modules within float32 round
 from __future__ import annotations
 
 import contextlib
+import weakref
 from collections.abc import Callable
 
 import torch
@@ -124,26 +125,28 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
 class PackedWeightCache:
     """A layer's weight as a (out, in) matrix in oneDNN's blocked layout, rebuilt when the parameter changes.
 
-    Validity is the parameter's storage and in-place version counter, which every optimiser step, ``copy_`` in
-    ``load_state_dict`` and EMA update advances. Not part of the state dict, and dropped on pickling/deepcopy (it is
-    an opaque oneDNN tensor)."""
+    Validity is the parameter object itself, its storage and its in-place version counter, which every optimiser
+    step, ``copy_`` in ``load_state_dict`` and EMA update advances (a parameter replaced, or given new ``.data``,
+    is a different object or storage). Not part of the state dict, and dropped on pickling/deepcopy (it is an opaque
+    oneDNN tensor)."""
 
     def __init__(self, as_matrix: Callable[[torch.Tensor], torch.Tensor]):
         self.as_matrix = as_matrix
+        self._weight: weakref.ref | None = None
         self._key: tuple[int, int] | None = None
         self._packed: torch.Tensor | None = None
 
     def get(self, weight: torch.Tensor) -> torch.Tensor:
         key = (weight.data_ptr(), weight._version)
-        if self._packed is None or self._key != key:
+        if self._packed is None or self._key != key or self._weight is None or self._weight() is not weight:
             with torch.inference_mode(False), torch.no_grad():
                 matrix = self.as_matrix(weight.detach()).contiguous()
                 self._packed = torch.ops.mkldnn._reorder_linear_weight(matrix, PACKING_ROWS_HINT)
-            self._key = key
+            self._weight, self._key = weakref.ref(weight), key
         return self._packed
 
     def __getstate__(self):
-        return {"as_matrix": self.as_matrix, "_key": None, "_packed": None}
+        return {"as_matrix": self.as_matrix, "_weight": None, "_key": None, "_packed": None}
 
 
 def packed_linear(
