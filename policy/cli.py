@@ -174,6 +174,9 @@ def cmd_run_policy(args) -> int:
 
     if args.rollouts < 1:
         return _fail(f"--rollouts must be >= 1, got {args.rollouts}")
+    if args.rollouts > 1 and args.rig != "sim":
+        # Nothing resets a real scene between rollouts: the next one would start wherever the last one left it.
+        return _fail("--rollouts > 1 needs the sim rig; on the real rig reset the scene and run one rollout at a time")
     if args.threads:
         import torch
 

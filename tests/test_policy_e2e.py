@@ -287,6 +287,10 @@ def test_run_policy_rollouts_report_the_lift_check_and_a_success_rate(trained, t
                              "--checkpoint", str(trained / "run" / "checkpoints" / "last.pt"), "--rollouts", "0"],
                             cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
     assert failed.returncode == 1 and "--rollouts must be >= 1" in failed.stderr
+    real = subprocess.run([sys.executable, "-m", "adaptac_collect.cli", "run-policy", "--rig", "real", "--checkpoint",
+                           str(trained / "run" / "checkpoints" / "last.pt"), "--rollouts", "3"],
+                          cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
+    assert real.returncode == 1 and "--rollouts > 1 needs the sim rig" in real.stderr
 
 
 @pytest.mark.slow
