@@ -22,11 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from adaptac_collect import schema  # noqa: E402
+from adaptac_collect.contract import schema  # noqa: E402
 from adaptac_collect.devices.synthetic import SyntheticRigConfig  # noqa: E402
-from adaptac_collect.episode_reader import Episode  # noqa: E402
-from adaptac_collect.recorder import Recorder  # noqa: E402
-from adaptac_collect.rigs import build_synthetic_rig, new_episode_info  # noqa: E402
+from adaptac_collect.contract.reader import Episode  # noqa: E402
+from adaptac_collect.session.recorder import Recorder  # noqa: E402
+from adaptac_collect.session.rigs import build_synthetic_rig, new_episode_info  # noqa: E402
 
 SENSOR_TOPICS = ("/camera/main/color", "/camera/main/depth", schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE,
                  schema.TOPIC_ARM_STATE)

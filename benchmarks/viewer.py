@@ -82,7 +82,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         episode = args.episode or record_episode(tmp / "bench.mcap", args.seconds)
-        from adaptac_collect.episode_reader import Episode
+        from adaptac_collect.contract.reader import Episode
 
         with Episode(episode) as opened:
             duration, size_mb = opened.duration_s, episode.stat().st_size / 1e6

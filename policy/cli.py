@@ -60,9 +60,10 @@ def _build_rig(args, hand_side: str, rollout: int):
     draws the object jitter, so repeated rollouts see different placements where jitter is configured)."""
     import dataclasses
 
-    from adaptac_collect import config_io, rigs
-    from adaptac_collect.record_config import RecordConfig
-    from adaptac_collect.recorder import RecorderConfig
+    from adaptac_collect import config_io
+    from adaptac_collect.session import rigs
+    from adaptac_collect.session.record_config import RecordConfig
+    from adaptac_collect.session.recorder import RecorderConfig
 
     if args.rig == "real":
         return rigs.build_real_rig(args.config), RecorderConfig()
@@ -74,7 +75,7 @@ def _build_rig(args, hand_side: str, rollout: int):
 
 
 def _rollout_path(args, rollout: int, info) -> Path:
-    from adaptac_collect.rigs import episode_path_for
+    from adaptac_collect.session.rigs import episode_path_for
 
     if not args.output:
         return episode_path_for(args.out, args.task, info)
@@ -88,11 +89,11 @@ def _run_rollout(args, policy, rollout: int, stop: threading.Event) -> dict | in
     """One closed-loop rollout, recorded as an episode. -> its result dict, or an exit code on failure."""
     from adaptac_collect.config_io import ConfigError
     from adaptac_collect.devices.base import DeviceError
-    from adaptac_collect.episode_reader import Episode
-    from adaptac_collect.episode_summary import format_summary, summarize
-    from adaptac_collect.policy_controller import LatestSamples, PolicyController, PolicyControllerConfig, tap_devices
-    from adaptac_collect.recorder import Recorder
-    from adaptac_collect.rigs import new_episode_info
+    from adaptac_collect.contract.reader import Episode
+    from adaptac_collect.contract.summary import format_summary, summarize
+    from adaptac_collect.session.policy_controller import LatestSamples, PolicyController, PolicyControllerConfig, tap_devices
+    from adaptac_collect.session.recorder import Recorder
+    from adaptac_collect.session.rigs import new_episode_info
 
     try:
         rig, recorder_config = _build_rig(args, policy.hand_side, rollout)

@@ -36,7 +36,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
-from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
 
 # ---------------------------------------------------------------------------------------------------------------
 # Data contract shared with the dataset: the sizes the model expects in a batch.

@@ -2,7 +2,7 @@
 
     from policy.inference import Policy
     policy = Policy.load("runs/ours/checkpoints/last.pt", device="cpu")
-    decision = policy.act(observation)        # adaptac_collect.policy_controller.Observation (device samples)
+    decision = policy.act(observation)        # adaptac_collect.session.policy_controller.Observation (device samples)
     decision.actions                          # (k, 25) base frame: TCP xyz, rot6d, 16 joint targets
     decision.attention                        # (2,) visual / tactile weights (force-guided fusion variants)
 
@@ -27,8 +27,8 @@ from typing import Literal
 import numpy as np
 import torch
 
-from adaptac_collect import codec
-from adaptac_collect.policy_controller import Observation, PolicyDecision
+from adaptac_collect.contract import codec
+from adaptac_collect.session.policy_controller import Observation, PolicyDecision
 from policy.data import forces as force_ops
 from policy.data.cloud import PinholeCamera, cloud_features, cloud_from_rgbd
 from policy.data.extract import decode_cloud_xyz, encode_cloud_offset, hand_model

@@ -18,7 +18,7 @@ from functools import cached_property
 
 import numpy as np
 
-from adaptac_collect.tactile_layout import (
+from retarget.tactile_layout import (
     FINGERS,
     PAD_NAMES,
     TAXEL_FIRST_ROW_Y_M,

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from adaptac_collect import schema
-from adaptac_collect.episode_reader import Episode
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import Episode
 
 RERUN = Path(sys.executable).with_name("rerun")
 

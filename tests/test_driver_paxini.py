@@ -35,7 +35,7 @@ from adaptac_collect.devices.paxini import (
     tactile_zero,
 )
 from adaptac_collect.devices.real_config import PaxiniGen1Config, PaxiniGen1PortConfig, PaxiniGen3Config
-from adaptac_collect.tactile_layout import PAD_NAMES
+from retarget.tactile_layout import PAD_NAMES
 
 pytest.importorskip("serial", reason="pyserial is needed for the PaXini drivers (pip install 'adaptac[paxini]')")
 

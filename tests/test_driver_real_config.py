@@ -86,7 +86,7 @@ def test_build_real_rig_from_yaml_with_fake_devices(tmp_path, monkeypatch):
     from adaptac_collect.devices.leap_dynamixel import LeapDynamixelHand
     from adaptac_collect.devices.paxini import PaxiniGen1Tactile
     from adaptac_collect.devices.realsense import RealSenseCamera
-    from adaptac_collect.rigs import build_real_rig
+    from adaptac_collect.session.rigs import build_real_rig
 
     recording = tmp_path / "cam.db3"
     record_synthetic_rgbd(recording, range(5))

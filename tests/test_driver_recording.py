@@ -17,13 +17,14 @@ import pytest
 from fakes import flexivrdk_fake
 from fakes.flexivrdk_fake import HOME_Q, HOME_TCP_POSE, FakeRobotWorld
 
-from adaptac_collect import codec, schema
-from adaptac_collect.controllers import Command, Controller
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.episode_summary import summarize
-from adaptac_collect.episode_writer import recording_path_for
-from adaptac_collect.recorder import Recorder, RecorderConfig, RigDevices
-from adaptac_collect.rigs import camera_calibration, new_episode_info
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.session.controllers import Command, Controller
+from adaptac_collect.contract.reader import Episode
+from adaptac_collect.contract.summary import summarize
+from adaptac_collect.contract.writer import recording_path_for
+from adaptac_collect.session.recorder import Recorder, RecorderConfig, RigDevices
+from adaptac_collect.session.rigs import camera_calibration, new_episode_info
 
 REALSENSE_REASON = (
     "pyrealsense2 cannot be imported: pip install 'adaptac[realsense]' (and apt-get install libusb-1.0-0)"
@@ -189,7 +190,7 @@ def test_paxini_gen1_stream_with_unplug_recorded_bit_exact(tmp_path):
 
     from adaptac_collect.devices.paxini import GROUP_EE, PaxiniGen1Tactile
     from adaptac_collect.devices.real_config import PaxiniGen1Config, PaxiniGen1PortConfig
-    from adaptac_collect.tactile_layout import PAD_NAMES
+    from retarget.tactile_layout import PAD_NAMES
 
     board = FakePaxiniGen1Board()
     sensor = PaxiniGen1Tactile(
@@ -445,7 +446,7 @@ def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
     from fakes.paxini_board import FakePaxiniGen1Board, Gen1StreamPlan
 
     from adaptac_collect.devices.real_config import build_real_devices
-    from adaptac_collect.tactile_layout import PAD_NAMES
+    from retarget.tactile_layout import PAD_NAMES
 
     board, bus = FakePaxiniGen1Board(), FakeDynamixelBus()
     rig_yaml = tmp_path / "RIG.yaml"

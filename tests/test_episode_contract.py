@@ -9,17 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from adaptac_collect import codec, schema
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
 from adaptac_collect.devices.base import ArmState, CameraIntrinsics, HandState, OperatorHandFrame, TactileFrame
-from adaptac_collect.episode_reader import (
+from adaptac_collect.contract.reader import (
     CorruptEpisodeError,
     Episode,
     EpisodeError,
     ForeignFileError,
     TruncatedEpisodeError,
 )
-from adaptac_collect.episode_writer import EpisodeExistsError, EpisodeWriter, WriterConfig
-from adaptac_collect.repair import repair
+from adaptac_collect.contract.writer import EpisodeExistsError, EpisodeWriter, WriterConfig
+from adaptac_collect.contract.repair import repair
 
 T0 = 1_800_000_000_000_000_000  # an epoch-ns start time far beyond float64's exact range
 JOINTS = [str(i) for i in range(16)]

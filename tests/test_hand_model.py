@@ -9,7 +9,7 @@ import torch
 
 pk = pytest.importorskip("pytorch_kinematics")
 
-from adaptac_collect.tactile_layout import FINGERS, PAD_NAMES  # noqa: E402
+from retarget.tactile_layout import FINGERS, PAD_NAMES  # noqa: E402
 from retarget.hand_model import (  # noqa: E402
     FINGER_JOINTS,
     FINGERTIP_LINKS,

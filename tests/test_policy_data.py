@@ -12,10 +12,11 @@ import pytest
 from episode_factory import record_sim_episodes
 import torch
 
-from adaptac_collect import codec, schema
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.episode_writer import EpisodeWriter
-from adaptac_collect.tactile_layout import NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import Episode
+from adaptac_collect.contract.writer import EpisodeWriter
+from retarget.tactile_layout import NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
 from policy.data import DatasetError, EpisodeDataError, PolicyDataset, collate, extract, resolve_episodes
 from policy.data import augment as aug
 from policy.data.cache import ArrayFile, write_arrays

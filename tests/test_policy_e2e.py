@@ -16,16 +16,17 @@ from episode_factory import record_sim_episodes
 import torch
 from test_policy_train import InMemorySamples, tiny_config
 
-from adaptac_collect import codec, schema
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
 from adaptac_collect.devices.base import ArmState, CameraIntrinsics, HandState, RGBDFrame, TactileFrame
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.policy_controller import (
+from adaptac_collect.contract.reader import Episode
+from adaptac_collect.session.policy_controller import (
     LatestSamples,
     Observation,
     PolicyController,
     tap_devices,
 )
-from adaptac_collect.recorder import RigDevices
+from adaptac_collect.session.recorder import RigDevices
 from policy.inference import InferenceConfig, Policy, TemporalEnsembler
 from policy.training import Trainer
 

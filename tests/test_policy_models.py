@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 import torch
 
-from adaptac_collect.tactile_layout import NUM_PADS, TAXELS_PER_PAD, taxel_neighbours
+from retarget.tactile_layout import NUM_PADS, TAXELS_PER_PAD, taxel_neighbours
 from policy import VARIANTS, PolicyConfig, paper_label, policy_config
 from policy.config import (
     ActionHeadConfig,

@@ -12,16 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from adaptac_collect import schema
+from adaptac_collect.contract import schema
 from adaptac_collect.devices import synthetic
 from adaptac_collect.devices.base import DeviceDisconnected, DeviceTimeout, TactileFrame, TactileSensor
 from adaptac_collect.devices.replay import ReplayConfig, ReplayRig
-from adaptac_collect.episode_reader import Episode, TruncatedEpisodeError
-from adaptac_collect.episode_summary import summarize
-from adaptac_collect.episode_writer import EpisodeExistsError
-from adaptac_collect.recorder import Recorder, RecorderConfig, RigDevices
-from adaptac_collect.repair import repair
-from adaptac_collect.rigs import build_synthetic_rig, new_episode_info
+from adaptac_collect.contract.reader import Episode, TruncatedEpisodeError
+from adaptac_collect.contract.summary import summarize
+from adaptac_collect.contract.writer import EpisodeExistsError
+from adaptac_collect.session.recorder import Recorder, RecorderConfig, RigDevices
+from adaptac_collect.contract.repair import repair
+from adaptac_collect.session.rigs import build_synthetic_rig, new_episode_info
 
 SMALL = synthetic.SyntheticRigConfig(width=160, height=120, pattern_frames=4)
 
@@ -234,7 +234,7 @@ class _FaultyArm(synthetic.SyntheticArm):
 
 
 def test_command_errors_are_recorded_and_the_control_loop_goes_on(tmp_path):
-    from adaptac_collect.controllers import Command, Controller
+    from adaptac_collect.session.controllers import Command, Controller
 
     class Wave(Controller):
         def step(self, now_ns):
@@ -258,7 +258,7 @@ def test_a_spinning_device_loop_gives_up_realtime_priority(tmp_path):
     """The bursty tactile never blocks: its loop must not keep SCHED_FIFO (it would starve the writer)."""
     import threading
 
-    from adaptac_collect import recorder as recorder_module
+    from adaptac_collect.session import recorder as recorder_module
 
     dropped_back = threading.Event()
     original = recorder_module._drop_realtime_priority

@@ -10,7 +10,7 @@ from adaptac_collect.clock import now_ns
 from adaptac_collect.devices.base import Arm, Camera, DeviceDisconnected, DeviceTimeout, Hand, TactileSensor
 from adaptac_collect.sim import PALM_DOWN_QUAT, ScriptedOperator, SimRig, SimRigConfig
 from adaptac_collect.sim.scene import HAND_PREFIX
-from adaptac_collect.tactile_layout import FINGERS, PAD_NAMES
+from retarget.tactile_layout import FINGERS, PAD_NAMES
 from retarget.hand_model import FINGERTIP_LINKS, JOINT_NAMES
 
 NO_CAMERA = SimRigConfig(camera_enabled=False)

@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from adaptac_collect import schema
-from adaptac_collect.codec import decode_color
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.codec import decode_color
 from adaptac_collect.devices.base import (
     DeviceDisconnected,
     DeviceTimeout,
     OperatorHandFrame,
     OperatorHandSource,
 )
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.teleop import (
+from adaptac_collect.contract.reader import Episode
+from adaptac_collect.session.teleop import (
     STATUS_HELD_OUTSIDE_IMAGE,
     STATUS_HELD_WRONG_SIDE,
     OperatorSourceConfig,

@@ -13,8 +13,8 @@ import time
 import pytest
 from test_viewer_support import record, run_cli
 
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.repair import repair
+from adaptac_collect.contract.reader import Episode
+from adaptac_collect.contract.repair import repair
 from viewer.index import (
     CurationError,
     CurationIndex,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from test_viewer_support import BlinkingOperator, FaultyTactile, HoldStill, record, run_cli
 
-from adaptac_collect.episode_reader import Episode
+from adaptac_collect.contract.reader import Episode
 from viewer.config import QualityConfig
 from viewer.index import CurationIndex
 from viewer.quality import FLAG_NAMES, analyze

@@ -24,9 +24,10 @@ from test_viewer_support import (
     sim_controller,
 )
 
-from adaptac_collect import codec, schema
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.tactile_layout import PAD_NAMES, TAXEL_COLS, TAXEL_ROWS, taxel_positions
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import Episode
+from retarget.tactile_layout import PAD_NAMES, TAXEL_COLS, TAXEL_ROWS, taxel_positions
 from retarget.hand_model import JOINT_NAMES, LeapHandModel
 from viewer import entities as E
 from viewer.config import ViewConfig

@@ -11,12 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptac_collect import codec, schema
-from adaptac_collect.controllers import Command, Controller, ScriptedController
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.session.controllers import Command, Controller, ScriptedController
 from adaptac_collect.devices import synthetic
 from adaptac_collect.devices.base import OperatorHandFrame, OperatorHandSource, TactileFrame
-from adaptac_collect.recorder import Recorder, RecorderConfig
-from adaptac_collect.rigs import build_sim_rig, build_synthetic_rig, new_episode_info
+from adaptac_collect.session.recorder import Recorder, RecorderConfig
+from adaptac_collect.session.rigs import build_sim_rig, build_synthetic_rig, new_episode_info
 
 SMALL = synthetic.SyntheticRigConfig(width=160, height=120, pattern_frames=4)
 WRIST_KEYPOINTS = np.array([[0.0, 0.0, 0.0]] + [[0.02 * (f - 2), 0.03 + 0.025 * k, 0.0]

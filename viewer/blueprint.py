@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import rerun.blueprint as rrb
 
-from adaptac_collect.tactile_layout import FINGERS, PAD_SEGMENTS
+from retarget.tactile_layout import FINGERS, PAD_SEGMENTS
 from viewer import entities as E
 from viewer.config import ViewConfig
 

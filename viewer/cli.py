@@ -20,7 +20,7 @@ def _fail(message: str) -> int:
 
 # ---- view ---------------------------------------------------------------------------------------------------------
 def cmd_view(args) -> int:
-    from adaptac_collect.episode_reader import EpisodeError
+    from adaptac_collect.contract.reader import EpisodeError
     from viewer.config import ViewConfig
     from viewer.index import CurationError
     from viewer.view import ViewError, show

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from adaptac_collect.episode_summary import SUMMARY_ALIGNMENT_RATE_HZ
+from adaptac_collect.contract.summary import SUMMARY_ALIGNMENT_RATE_HZ
 
 Rgba = tuple[int, int, int, int]
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from adaptac_collect import schema
-from adaptac_collect.tactile_layout import FINGERS, PAD_NAMES
+from adaptac_collect.contract import schema
+from retarget.tactile_layout import FINGERS, PAD_NAMES
 from retarget.hand_model import FINGER_JOINTS
 
 WORLD = "world"  # the robot base frame

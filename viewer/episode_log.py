@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 import rerun as rr
 
-from adaptac_collect import codec, schema
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.tactile_layout import (
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import Episode
+from retarget.tactile_layout import (
     NUM_PADS,
     PAD_NAMES,
     TAXEL_COLS,

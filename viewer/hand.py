@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adaptac_collect.episode_reader import Episode
+from adaptac_collect.contract.reader import Episode
 from retarget.hand_model import SIDES, LeapHandModel
 from viewer.urdf_model import UrdfError, UrdfModel, parse_urdf
 

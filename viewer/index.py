@@ -27,7 +27,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from adaptac_collect.episode_reader import (
+from adaptac_collect.contract.reader import (
     CorruptEpisodeError,
     Episode,
     EpisodeError,

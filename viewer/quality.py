@@ -11,10 +11,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adaptac_collect import schema
-from adaptac_collect.episode_reader import Episode
-from adaptac_collect.episode_summary import EpisodeSummary, summarize
-from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import Episode
+from adaptac_collect.contract.summary import EpisodeSummary, summarize
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
 from viewer.config import QualityConfig
 
 # Bump when the checks change: the index re-analyses episodes analysed by an older version.

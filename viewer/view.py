@@ -16,7 +16,7 @@ from pathlib import Path
 
 import rerun as rr
 
-from adaptac_collect.episode_reader import Episode
+from adaptac_collect.contract.reader import Episode
 from viewer.blueprint import build_blueprint
 from viewer.config import ViewConfig
 from viewer.episode_log import LogResult, log_episode, prepare

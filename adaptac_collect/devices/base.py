@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
 
 
 class DeviceError(RuntimeError):

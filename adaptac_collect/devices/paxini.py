@@ -64,7 +64,7 @@ from adaptac_collect.devices.real_config import (
     TactileConfig,
     load_rig_config,
 )
-from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXEL_COLS, TAXEL_ROWS, TAXELS_PER_PAD
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXEL_COLS, TAXEL_ROWS, TAXELS_PER_PAD
 
 # ---- first-generation wire format --------------------------------------------------------------------------------
 FRAME_LENGTH = 50

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from adaptac_collect import config_io
-from adaptac_collect.tactile_layout import FINGERS, PAD_NAMES
+from retarget.tactile_layout import FINGERS, PAD_NAMES
 
 IDENTITY_4X4_ROW_MAJOR = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 LEAP_NUM_MOTORS = 16
@@ -248,7 +248,7 @@ def load_rig_config(path: str | Path | None, overrides: list[str] | None = None)
 
 
 def build_real_devices(rig_yaml: str | Path, overrides: list[str] | None = None):
-    """The real rig's drivers from a RIG.yaml, as an `adaptac_collect.rigs.Rig` (used by `--rig real`).
+    """The real rig's drivers from a RIG.yaml, as an `adaptac_collect.session.rigs.Rig` (used by `--rig real`).
 
     Cameras are started here, because the rig's calibration record needs their intrinsics; the other devices are
     started by whoever uses the rig (the recorder starts every device; start() is idempotent).
@@ -257,8 +257,8 @@ def build_real_devices(rig_yaml: str | Path, overrides: list[str] | None = None)
     from adaptac_collect.devices.leap_dynamixel import LeapDynamixelHand
     from adaptac_collect.devices.paxini import make_tactile_sensor
     from adaptac_collect.devices.realsense import open_realsense_cameras
-    from adaptac_collect.recorder import RigDevices
-    from adaptac_collect.rigs import Rig
+    from adaptac_collect.session.recorder import RigDevices
+    from adaptac_collect.session.rigs import Rig
 
     config = load_rig_config(rig_yaml, overrides)
     hand = LeapDynamixelHand(config.hand, config.safety) if config.hand is not None else None

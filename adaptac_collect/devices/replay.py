@@ -16,7 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adaptac_collect import clock, codec, schema
+from adaptac_collect import clock
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
 from adaptac_collect.devices.base import (
     Arm,
     ArmState,
@@ -32,7 +34,7 @@ from adaptac_collect.devices.base import (
     TactileFrame,
     TactileSensor,
 )
-from adaptac_collect.episode_reader import Episode
+from adaptac_collect.contract.reader import Episode
 
 _END = object()
 

@@ -25,7 +25,7 @@ from adaptac_collect.devices.base import (
     TactileFrame,
     TactileSensor,
 )
-from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
 
 HAND_JOINTS = tuple(str(i) for i in range(16))
 

@@ -34,7 +34,7 @@ from adaptac_collect.sim.devices import SimArm, SimCamera, SimHand, SimTactile  
 from adaptac_collect.sim.render import RGBDRenderer  # noqa: E402
 from adaptac_collect.sim.scene import HAND_PREFIX, SceneIndex, build_scene_xml  # noqa: E402
 from adaptac_collect.sim.tactile import PadForceSensor  # noqa: E402
-from adaptac_collect.tactile_layout import NUM_PADS, PAD_NAMES  # noqa: E402
+from retarget.tactile_layout import NUM_PADS, PAD_NAMES  # noqa: E402
 from retarget.hand_model import LeapHandModel  # noqa: E402
 
 NS_PER_S = 1_000_000_000

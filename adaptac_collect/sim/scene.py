@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from adaptac_collect.sim.config import SimRigConfig, initial_object_positions
-from adaptac_collect.tactile_layout import PAD_NAMES
+from retarget.tactile_layout import PAD_NAMES
 from retarget.hand_model import JOINT_NAMES, LeapHandModel, MjcfOptions
 
 HAND_PREFIX = "hand_"

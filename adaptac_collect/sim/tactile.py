@@ -11,7 +11,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD, taxel_positions
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD, taxel_positions
 
 
 class PadForceSensor:

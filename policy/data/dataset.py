@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from adaptac_collect.episode_reader import Episode, EpisodeError
+from adaptac_collect.contract.reader import Episode, EpisodeError
 from policy.data import augment as aug
 from policy.data.cache import ArrayFile, CacheFileError, cache_path, episode_key, write_arrays
 from policy.data.cloud import cloud_features, voxelize

@@ -36,9 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptac_collect import codec, schema
-from adaptac_collect.episode_reader import Episode, EpisodeError
-from adaptac_collect.tactile_layout import NUM_PADS, TAXELS_PER_PAD
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import Episode, EpisodeError
+from retarget.tactile_layout import NUM_PADS, TAXELS_PER_PAD
 from policy.data import forces as force_ops
 from policy.data.cloud import PinholeCamera, cloud_from_rgbd
 from policy.data.poses import actions_to_camera, rotation_to_6d

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from adaptac_collect.tactile_layout import NUM_PADS, TAXELS_PER_PAD
+from retarget.tactile_layout import NUM_PADS, TAXELS_PER_PAD
 
 
 def clean_tactile(forces: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Conversions between the 25-D action (xyz + 6-D rotation + 16 joints) and 4x4 TCP poses, and between frames.
 
-The 6-D rotation is the first two COLUMNS of R (``adaptac_collect.codec.rotation_6d``), the project's convention.
+The 6-D rotation is the first two COLUMNS of R (``adaptac_collect.contract.codec.rotation_6d``), the project's convention.
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from adaptac_collect.tactile_layout import NUM_PADS, PAD_NAMES, TAXELS_PER_PAD, taxel_neighbours, taxel_positions
+from retarget.tactile_layout import NUM_PADS, PAD_NAMES, TAXELS_PER_PAD, taxel_neighbours, taxel_positions
 
 NUM_TAXELS = NUM_PADS * TAXELS_PER_PAD
 FEATURE_CHANNELS = 12

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from adaptac_collect.tactile_layout import NUM_PADS, TAXELS_PER_PAD, taxel_neighbours
+from retarget.tactile_layout import NUM_PADS, TAXELS_PER_PAD, taxel_neighbours
 from policy.config import (
     FORCE_DIM,
     NUM_TAXELS,

@@ -27,7 +27,7 @@ from adaptac_collect.devices.paxini import (
     TAG_TIP,
     encode_gen1_frame,
 )
-from adaptac_collect.tactile_layout import FORCE_AXES, TAXELS_PER_PAD
+from retarget.tactile_layout import FORCE_AXES, TAXELS_PER_PAD
 
 from .pty_link import PtyLink
 

@@ -23,7 +23,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk
 from mcap_protobuf.decoder import DecoderFactory
 
-from adaptac_collect import schema
+from adaptac_collect.contract import schema
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 from adaptac_collect.devices.replay import ReplayConfig
 from adaptac_collect.devices.synthetic import SyntheticRigConfig
-from adaptac_collect.recorder import RecorderConfig
+from adaptac_collect.session.recorder import RecorderConfig
 from adaptac_collect.sim import SimRigConfig
 
 
@@ -25,8 +25,8 @@ class RecordConfig:
 
 def build_recording_rig(name: str, config: RecordConfig, replay_source: str | None = None):
     """-> (Rig, Controller | None) for `adaptac-collect record --rig NAME`."""
-    from adaptac_collect import rigs
-    from adaptac_collect.controllers import ScriptedController
+    from adaptac_collect.session import rigs
+    from adaptac_collect.session.controllers import ScriptedController
 
     if name == "sim":
         from adaptac_collect.sim import ScriptedOperator

@@ -15,9 +15,10 @@ from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Me
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from adaptac_collect import __version__, schema
-from adaptac_collect.episode_reader import MCAP_MAGIC, Episode, EpisodeError
-from adaptac_collect.episode_writer import EPISODE_SUFFIX, RECORDING_SUFFIX, EpisodeExistsError, publish_without_overwrite
+from adaptac_collect import __version__
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import MCAP_MAGIC, Episode, EpisodeError
+from adaptac_collect.contract.writer import EPISODE_SUFFIX, RECORDING_SUFFIX, EpisodeExistsError, publish_without_overwrite
 
 
 @dataclass

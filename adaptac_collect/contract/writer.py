@@ -21,7 +21,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from adaptac_collect import __version__, schema
+from adaptac_collect import __version__
+from adaptac_collect.contract import schema
 
 RECORDING_SUFFIX = ".recording"
 EPISODE_SUFFIX = ".mcap"

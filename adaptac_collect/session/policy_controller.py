@@ -20,8 +20,8 @@ from typing import Protocol
 
 import numpy as np
 
-from adaptac_collect import schema
-from adaptac_collect.controllers import Command, Controller
+from adaptac_collect.contract import schema
+from adaptac_collect.session.controllers import Command, Controller
 from adaptac_collect.devices.base import (
     Arm,
     ArmState,
@@ -33,7 +33,7 @@ from adaptac_collect.devices.base import (
     TactileFrame,
     TactileSensor,
 )
-from adaptac_collect.recorder import RigDevices
+from adaptac_collect.session.recorder import RigDevices
 
 NS_PER_S = 1_000_000_000
 ATTENTION_LABELS = ("visual", "tactile")  # order of AdapTacPolicy's attention weights

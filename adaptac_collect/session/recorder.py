@@ -25,8 +25,10 @@ from pathlib import Path
 import numpy as np
 import scipy.spatial.transform  # noqa: F401 - loaded up front, not in a device loop on its first arm sample
 
-from adaptac_collect import clock, codec, schema
-from adaptac_collect.controllers import Command, Controller
+from adaptac_collect import clock
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.session.controllers import Command, Controller
 from adaptac_collect.devices.base import (
     Arm,
     Camera,
@@ -36,7 +38,7 @@ from adaptac_collect.devices.base import (
     OperatorHandSource,
     TactileSensor,
 )
-from adaptac_collect.episode_writer import EpisodeWriter, WriterConfig
+from adaptac_collect.contract.writer import EpisodeWriter, WriterConfig
 
 _STOP = object()
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from adaptac_collect import schema
+from adaptac_collect.contract import schema
 from adaptac_collect.devices.base import (
     ArmState,
     CameraIntrinsics,
@@ -16,7 +16,7 @@ from adaptac_collect.devices.base import (
     OperatorHandFrame,
     TactileFrame,
 )
-from adaptac_collect.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
 
 DEFAULT_JPEG_QUALITY = 90
 

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptac_collect import __version__, clock, schema
-from adaptac_collect.recorder import RigDevices
+from adaptac_collect import __version__, clock
+from adaptac_collect.contract import schema
+from adaptac_collect.session.recorder import RigDevices
 
 RIG_NAMES = ("sim", "synthetic", "replay", "real")
 

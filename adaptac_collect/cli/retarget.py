@@ -1,12 +1,12 @@
 """`adaptac-collect teleop | retarget | retarget-keypoints`: the retarget package driving and filling episodes.
 
-Only parsing and printing here; the work is in `adaptac_collect.teleop`. Heavy imports (MuJoCo, MediaPipe) happen
+Only parsing and printing here; the work is in `adaptac_collect.session.teleop`. Heavy imports (MuJoCo, MediaPipe) happen
 inside the commands, so `adaptac-collect --help` stays fast.
 """
 
 from __future__ import annotations
 
-from adaptac_collect.cli_common import fail
+from adaptac_collect.cli.common import fail
 
 import math
 import signal
@@ -45,7 +45,7 @@ def _teleop_config(data: dict, side: str | None, method: str | None, model_path:
     import dataclasses
 
     from adaptac_collect import config_io
-    from adaptac_collect.teleop import TeleopConfig
+    from adaptac_collect.session.teleop import TeleopConfig
 
     config = config_io.from_dict(TeleopConfig, data.get("teleop") or {}, "teleop")
     if side:  # tracker and retargeter together
@@ -74,10 +74,10 @@ def _make_tracker(config):
 
 # ---- teleop -------------------------------------------------------------------------------------------------------
 def cmd_teleop(args) -> int:
-    from adaptac_collect import schema
-    from adaptac_collect.cli_common import progress_printer
+    from adaptac_collect.contract import schema
+    from adaptac_collect.cli.common import progress_printer
     from adaptac_collect.config_io import ConfigError
-    from adaptac_collect.teleop import OPERATOR_CAMERA_NAME
+    from adaptac_collect.session.teleop import OPERATOR_CAMERA_NAME
 
     if args.max_frames is not None and args.max_frames < 1:
         return fail(f"--max-frames must be at least 1, got {args.max_frames}")
@@ -85,7 +85,7 @@ def cmd_teleop(args) -> int:
         data = _load_sections(args.config, args.set, CONFIG_SECTIONS_TELEOP)
         config = _teleop_config(data, args.hand, args.method, args.model, args.max_frames)
         from adaptac_collect import config_io
-        from adaptac_collect.recorder import RecorderConfig
+        from adaptac_collect.session.recorder import RecorderConfig
         from adaptac_collect.sim import SimRigConfig
 
         sim_config = config_io.from_dict(SimRigConfig, {**(data.get("sim") or {}), "hand_side": config.side}, "sim")
@@ -106,12 +106,12 @@ def cmd_teleop(args) -> int:
         video.close()
         return fail(str(exc))
 
-    from adaptac_collect.episode_reader import Episode
-    from adaptac_collect.episode_summary import format_summary, summarize
-    from adaptac_collect.episode_writer import EpisodeExistsError
-    from adaptac_collect.recorder import Recorder
-    from adaptac_collect.rigs import build_sim_rig, camera_calibration, episode_path_for, new_episode_info
-    from adaptac_collect.teleop import TeleopController, TrackedOperatorSource
+    from adaptac_collect.contract.reader import Episode
+    from adaptac_collect.contract.summary import format_summary, summarize
+    from adaptac_collect.contract.writer import EpisodeExistsError
+    from adaptac_collect.session.recorder import Recorder
+    from adaptac_collect.session.rigs import build_sim_rig, camera_calibration, episode_path_for, new_episode_info
+    from adaptac_collect.session.teleop import TeleopController, TrackedOperatorSource
 
     stop = threading.Event()
     source = TrackedOperatorSource(video, tracker, config.source, base_from_camera=config.wrist_to_arm.base_from_camera,
@@ -183,9 +183,9 @@ def cmd_teleop(args) -> int:
 # ---- retarget VIDEO -----------------------------------------------------------------------------------------------
 def cmd_retarget(args) -> int:
     from adaptac_collect.config_io import ConfigError
-    from adaptac_collect.episode_reader import Episode
-    from adaptac_collect.episode_summary import format_summary, summarize
-    from adaptac_collect.episode_writer import EPISODE_SUFFIX, EpisodeExistsError
+    from adaptac_collect.contract.reader import Episode
+    from adaptac_collect.contract.summary import format_summary, summarize
+    from adaptac_collect.contract.writer import EPISODE_SUFFIX, EpisodeExistsError
 
     if args.max_frames is not None and args.max_frames < 1:
         return fail(f"--max-frames must be at least 1, got {args.max_frames}")
@@ -208,7 +208,7 @@ def cmd_retarget(args) -> int:
 
     from tqdm import tqdm
 
-    from adaptac_collect.teleop import retarget_video
+    from adaptac_collect.session.teleop import retarget_video
 
     total = video.frame_count
     if args.max_frames is not None:
@@ -242,7 +242,7 @@ def cmd_retarget_keypoints(args) -> int:
     from retarget.config import RetargetConfig
     from retarget.keypoints_io import load_keypoints
 
-    from adaptac_collect.teleop import retarget_keypoints
+    from adaptac_collect.session.teleop import retarget_keypoints
 
     try:
         keypoints = load_keypoints(args.keypoints)
@@ -292,7 +292,7 @@ def register(sub) -> None:
     teleop.add_argument("--model", help="MediaPipe hand_landmarker.task (default: $ADAPTAC_HAND_LANDMARKER, else "
                         "~/.cache/adaptac/hand_landmarker.task)")
     teleop.add_argument("--config", help="YAML/TOML file with sections sim, recorder, teleop "
-                        "(teleop: see adaptac_collect/teleop.py TeleopConfig)")
+                        "(teleop: see adaptac_collect/session/teleop.py TeleopConfig)")
     teleop.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config value, e.g. --set teleop.wrist_to_arm.position_scale=1.5 (repeatable)")
     teleop.add_argument("--quiet", action="store_true", help="no progress line")

@@ -29,8 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptac_collect import clock, codec, schema
-from adaptac_collect.controllers import Command, Controller
+from adaptac_collect import clock
+from adaptac_collect.contract import codec
+from adaptac_collect.contract import schema
+from adaptac_collect.session.controllers import Command, Controller
 from adaptac_collect.devices.base import (
     Camera,
     CameraIntrinsics,
@@ -550,9 +552,9 @@ def retarget_video(video, episode_path, config: TeleopConfig | None = None, *, t
     attached. `online`: frame-by-frame as in teleoperation; else the batched solver over the whole sequence.
     `progress(n)` is called with the number of frames just processed. A failed run leaves no file behind.
     """
-    from adaptac_collect.episode_writer import EpisodeWriter
-    from adaptac_collect.recorder import RigDevices
-    from adaptac_collect.rigs import Rig, camera_calibration, new_episode_info
+    from adaptac_collect.contract.writer import EpisodeWriter
+    from adaptac_collect.session.recorder import RigDevices
+    from adaptac_collect.session.rigs import Rig, camera_calibration, new_episode_info
     from retarget.hand_model import LeapHandModel
     from retarget.optimizers import SeqRetargeter, retarget_batch
     from retarget.trackers import make_tracker

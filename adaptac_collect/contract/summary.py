@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adaptac_collect import schema
-from adaptac_collect.episode_reader import Episode
+from adaptac_collect.contract import schema
+from adaptac_collect.contract.reader import Episode
 
 SUMMARY_ALIGNMENT_RATE_HZ = 5.0  # the policy's rate: the skew a dataset built from this episode would see
 

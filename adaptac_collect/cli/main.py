@@ -9,13 +9,13 @@ import sys
 import threading
 from pathlib import Path
 
-from adaptac_collect.cli_common import EXIT_FAILED, EXIT_USAGE, fail, progress_printer
+from adaptac_collect.cli.common import EXIT_FAILED, EXIT_USAGE, fail, progress_printer
 
 
 # ---- record -------------------------------------------------------------------------------------------------------
 def _record_config(args):
     from adaptac_collect import config_io
-    from adaptac_collect.record_config import RecordConfig
+    from adaptac_collect.session.record_config import RecordConfig
 
     if args.rig == "real":  # for the real rig, --config is the RIG.yaml itself
         return RecordConfig(real=args.config)
@@ -29,21 +29,21 @@ def _record_config(args):
 
 def cmd_record(args) -> int:
     from adaptac_collect.config_io import ConfigError
-    from adaptac_collect.episode_reader import Episode
-    from adaptac_collect.episode_summary import format_summary, summarize
-    from adaptac_collect.episode_writer import EpisodeExistsError
-    from adaptac_collect.recorder import Recorder
-    from adaptac_collect.record_config import build_recording_rig
+    from adaptac_collect.contract.reader import Episode
+    from adaptac_collect.contract.summary import format_summary, summarize
+    from adaptac_collect.contract.writer import EpisodeExistsError
+    from adaptac_collect.session.recorder import Recorder
+    from adaptac_collect.session.record_config import build_recording_rig
 
     from adaptac_collect.devices.base import DeviceError
-    from adaptac_collect.episode_reader import EpisodeError
+    from adaptac_collect.contract.reader import EpisodeError
 
     try:
         config = _record_config(args)
         rig, controller = build_recording_rig(args.rig, config, replay_source=args.source)
     except (ConfigError, FileNotFoundError, ValueError, DeviceError, EpisodeError) as exc:
         return fail(str(exc))
-    from adaptac_collect.rigs import episode_path_for, new_episode_info
+    from adaptac_collect.session.rigs import episode_path_for, new_episode_info
 
     info = new_episode_info(args.task, args.operator, rig)
     path = Path(args.output) if args.output else episode_path_for(args.out, args.task, info)
@@ -81,8 +81,8 @@ def cmd_record(args) -> int:
 
 # ---- info / repair ------------------------------------------------------------------------------------------------
 def cmd_info(args) -> int:
-    from adaptac_collect.episode_reader import Episode, EpisodeError
-    from adaptac_collect.episode_summary import format_summary, summarize
+    from adaptac_collect.contract.reader import Episode, EpisodeError
+    from adaptac_collect.contract.summary import format_summary, summarize
 
     status = 0
     for path in args.episodes:
@@ -96,9 +96,9 @@ def cmd_info(args) -> int:
 
 
 def cmd_repair(args) -> int:
-    from adaptac_collect.episode_reader import EpisodeError
-    from adaptac_collect.episode_writer import EpisodeExistsError
-    from adaptac_collect.repair import repair
+    from adaptac_collect.contract.reader import EpisodeError
+    from adaptac_collect.contract.writer import EpisodeExistsError
+    from adaptac_collect.contract.repair import repair
 
     try:
         report = repair(args.episode, args.out, delete_source=args.delete_original)
@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _extension_commands():
     """Sub-commands that live with their packages (retarget, viewer, policy, drivers)."""
     registrars = []
-    for module_name in ("adaptac_collect.cli_devices", "adaptac_collect.cli_retarget", "viewer.cli", "policy.cli"):
+    for module_name in ("adaptac_collect.cli.devices", "adaptac_collect.cli.retarget", "viewer.cli", "policy.cli"):
         try:
             module = __import__(module_name, fromlist=["register"])
         except ModuleNotFoundError as exc:

@@ -1,0 +1,5 @@
+import sys
+
+from adaptac_collect.cli.main import main
+
+sys.exit(main())
