@@ -80,14 +80,17 @@ def test_stall_reconnects_then_gives_up_after_the_budget(recording, tmp_path):
     copy.write_bytes(recording.read_bytes())
     camera = RealSenseCamera(_config(copy, frame_timeout_s=0.3, reconnect_attempts=2, reconnect_interval_s=0.05))
     with camera:
-        first = [camera.read(timeout_s=3.0) for _ in range(3)]
+        # Far enough into the file that the reopened stream (which restarts near frame 0, maybe losing a frame or
+        # two at start-up) is recognisable by its frame numbers going back.
+        first = [camera.read(timeout_s=3.0) for _ in range(10)]
         camera.playback.pause()  # the stream stalls like an unplugged camera
-        resumed = None
+        resumed, previous = None, first[-1].frame_index
         for _ in range(200):
             frame = camera.read(timeout_s=3.0)
-            if frame.frame_index < first[-1].frame_index:
+            if frame.frame_index < previous:
                 resumed = frame  # the reopened stream starts again
                 break
+            previous = frame.frame_index
         assert resumed is not None and camera.stats()["reconnects"] == 1
         camera.playback.pause()
         os.remove(copy)  # now reopening fails every time
@@ -95,6 +98,61 @@ def test_stall_reconnects_then_gives_up_after_the_budget(recording, tmp_path):
             for _ in range(200):
                 camera.read(timeout_s=3.0)
     assert camera.stats()["reconnects"] == 1
+
+
+def _drain_queue(camera, limit):
+    """Read what is already queued; returns how many frames came before a read timed out."""
+    for count in range(limit + 1):
+        try:
+            camera.read(timeout_s=0.05)
+        except DeviceTimeout:
+            return count
+    pytest.fail(f"more than {limit} frames arrived from a paused stream")
+
+
+def test_reads_during_a_reconnect_wait_and_end_only_when_the_budget_is_spent(recording, monkeypatch):
+    """The reconnect is held open at the gate while reads land, so the interleaving is the same on any machine."""
+    import pyrealsense2
+
+    from adaptac_collect.devices import realsense
+    from fakes.realsense_gate import GatedRealSense
+
+    gate = GatedRealSense(pyrealsense2)
+    monkeypatch.setattr(realsense, "import_pyrealsense2", lambda: gate)
+    queue_size = 4
+    camera = RealSenseCamera(
+        _config(recording, frame_timeout_s=0.2, reconnect_attempts=2, reconnect_interval_s=0.01, queue_size=queue_size)
+    )
+    with camera:
+        camera.read(timeout_s=3.0)
+        camera.playback.pause()  # stall -> the capture thread reconnects; attempt 1 stops at the gate
+        assert gate.wait_until_held(1)
+        assert camera.state == realsense.RECONNECTING
+        _drain_queue(camera, queue_size)  # frames from before the stall are still delivered
+        with pytest.raises(DeviceTimeout, match="reconnecting: attempt 1 of 2"):
+            camera.read(timeout_s=0.05)  # waits and times out: neither "read before start" nor disconnected
+        assert camera.stats()["reconnects"] == 0
+        gate.release(succeed=True)  # the camera is back
+        frame = camera.read(timeout_s=5.0)
+        assert frame.color.shape == (48, 64, 3) and camera.stats()["reconnects"] == 1
+        assert camera.state == realsense.STREAMING
+
+        camera.playback.pause()  # a second stall; this time the camera never comes back
+        assert gate.wait_until_held(2)
+        _drain_queue(camera, queue_size)
+        with pytest.raises(DeviceTimeout, match="reconnecting: attempt 1 of 2"):
+            camera.read(timeout_s=0.05)
+        gate.release(succeed=False)
+        assert gate.wait_until_held(3)  # the second and last attempt of the budget
+        with pytest.raises(DeviceTimeout, match="reconnecting: attempt 2 of 2"):
+            camera.read(timeout_s=0.05)  # one attempt is left: still only a timeout
+        gate.release(succeed=False)
+        with pytest.raises(DeviceDisconnected, match="2 reconnect attempts failed"):
+            camera.read(timeout_s=5.0)
+        assert camera.state == realsense.ENDED
+        with pytest.raises(DeviceDisconnected):
+            camera.read(timeout_s=0.01)  # the end is final
+    assert gate.held == 3 and camera.stats()["reconnects"] == 1
 
 
 def test_missing_serial_and_file_give_clear_errors(tmp_path):

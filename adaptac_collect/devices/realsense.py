@@ -13,8 +13,11 @@ paired with different depth frames; the driver keeps the pairing whose depth tim
 depth stamp is within half a frame period is emitted at once, otherwise when the next colour frame arrives).
 
 Unplug / stall: when no frame arrives for `frame_timeout_s` or librealsense raises, the pipeline is restarted up
-to `reconnect_attempts` times, `reconnect_interval_s` apart; frames resume with the mapping reset. When the budget
-is spent, `read()` raises `DeviceDisconnected` after the frames already queued.
+to `reconnect_attempts` times, `reconnect_interval_s` apart; frames resume with the mapping reset. A `read()` while
+the camera reconnects waits like any other read (a frame, or `DeviceTimeout` after its timeout); only when the
+budget is spent does `read()` raise `DeviceDisconnected`, after the frames already queued. The camera's lifecycle
+(`state`: not started, streaming, reconnecting, ended) changes only under the lock `read()` waits on, so a read can
+never see the half-torn-down pipeline of a reconnect.
 
 Playback: `playback_file` replays a recording (`rs.config.enable_device_from_file`, .db3 from librealsense 2.59's
 recorder or a .bag); the end of the file is `DeviceDisconnected`. `open_realsense_cameras` opens several cameras.
@@ -46,6 +49,11 @@ REALSENSE_EXTRA_HINT = (
 )
 MS_TO_NS = 1_000_000
 CAPTURE_POLL_S = 0.1  # the capture thread checks for close() at least this often
+# lifecycle states (RealSenseCamera.state)
+NOT_STARTED = "not started"
+STREAMING = "streaming"
+RECONNECTING = "reconnecting"
+ENDED = "ended"
 # librealsense distortion models -> the names foxglove.CameraCalibration uses
 DISTORTION_NAMES = {
     "none": "plumb_bob",
@@ -94,6 +102,8 @@ class RealSenseCamera(Camera):
         self._queue: collections.deque[RGBDFrame] = collections.deque()
         self._cond = threading.Condition()
         self._end: DeviceError | None = None
+        self._state = NOT_STARTED  # changed only under self._cond
+        self._reconnect_attempt = 0  # the attempt in progress while reconnecting (1-based)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last_frame_number: int | None = None
@@ -125,6 +135,19 @@ class RealSenseCamera(Camera):
             return None
         return self._profile.get_device().as_playback()
 
+    @property
+    def state(self) -> str:
+        """NOT_STARTED, STREAMING, RECONNECTING or ENDED."""
+        with self._cond:
+            return self._state
+
+    def _set_state(self, state: str, attempt: int = 0) -> None:
+        with self._cond:
+            if self._state != ENDED:  # the end is final
+                self._state = state
+                self._reconnect_attempt = attempt
+            self._cond.notify_all()
+
     def dropped_samples(self) -> int:
         return self.dropped + self.queue_dropped
 
@@ -140,10 +163,12 @@ class RealSenseCamera(Camera):
 
     # -- lifecycle ----------------------------------------------------------------------------------------------------
     def start(self) -> None:
-        if self._thread is not None:
-            return
+        with self._cond:
+            if self._state != NOT_STARTED:  # idempotent; a closed camera stays ended
+                return
         self._rs = import_pyrealsense2()
         self._open()
+        self._set_state(STREAMING)
         self._thread = threading.Thread(target=self._capture, name=f"realsense-{self.name}", daemon=True)
         self._thread.start()
 
@@ -183,14 +208,21 @@ class RealSenseCamera(Camera):
                 f"{self._describe()} did not start at {w}x{h}@{fps} ({exc}); check that the camera supports that "
                 "mode (realsense-viewer lists them)"
             ) from exc
-        device = profile.get_device()
-        if self.config.playback_file:
-            device.as_playback().set_real_time(self.config.playback_real_time)
-        depth_scale = self.config.depth_units_m
-        if self.config.enable_depth:
-            depth_scale = device.first_depth_sensor().get_depth_scale()  # what the camera actually uses
-        color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
-        self._intrinsics = intrinsics_from_profile(rs, color_profile, depth_scale)
+        try:
+            device = profile.get_device()
+            if self.config.playback_file:
+                device.as_playback().set_real_time(self.config.playback_real_time)
+            depth_scale = self.config.depth_units_m
+            if self.config.enable_depth:
+                depth_scale = device.first_depth_sensor().get_depth_scale()  # what the camera actually uses
+            color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
+            self._intrinsics = intrinsics_from_profile(rs, color_profile, depth_scale)
+        except RuntimeError as exc:  # the device vanished right after starting: do not leak a running pipeline
+            try:
+                pipeline.stop()
+            except RuntimeError:
+                pass
+            raise DeviceError(f"{self._describe()} started but could not be queried ({exc})") from exc
         self._align = rs.align(rs.stream.color) if self.config.enable_depth else None
         self._pipeline = pipeline
         self._profile = profile
@@ -234,6 +266,7 @@ class RealSenseCamera(Camera):
         with self._cond:
             if self._end is None:
                 self._end = error
+            self._state = ENDED
             self._cond.notify_all()
 
     def _playback_ended(self) -> bool:
@@ -241,6 +274,12 @@ class RealSenseCamera(Camera):
         return playback is not None and playback.current_status() == self._rs.playback_status.stopped
 
     def _capture(self) -> None:
+        try:
+            self._capture_until_the_end()
+        except Exception as exc:  # noqa: BLE001 - a reader must learn that no frame will come, never wait forever
+            self._finish(DeviceDisconnected(f"{self._describe()}: the capture thread failed ({exc!r})"))
+
+    def _capture_until_the_end(self) -> None:
         # wait in short slices so close() is prompt; a stall is frame_timeout_s without a frame
         slice_ms = int(min(self.config.frame_timeout_s, CAPTURE_POLL_S) * 1000)
         last_frame_s = time.monotonic()
@@ -268,18 +307,22 @@ class RealSenseCamera(Camera):
                 last_frame_s = time.monotonic()
 
     def _reconnect(self, failure: str) -> bool:
+        self._set_state(RECONNECTING, 1)
         self._close_pipeline()
-        for _ in range(self.config.reconnect_attempts):
+        for attempt in range(1, self.config.reconnect_attempts + 1):
+            self._set_state(RECONNECTING, attempt)
             if self._stop.wait(self.config.reconnect_interval_s):
                 return False
             try:
                 self._open()
-            except DeviceError:
+            except (DeviceError, RuntimeError):  # still gone (librealsense raises RuntimeError mid-enumeration)
+                self._close_pipeline()
                 continue
             self.reconnects += 1
             self._last_frame_number = None
             self._pending = None
             self._mapper = clock.DeviceClockMapper()  # a re-enumerated camera restarts its clock
+            self._set_state(STREAMING)
             return True
         self._finish(
             DeviceDisconnected(
@@ -344,11 +387,17 @@ class RealSenseCamera(Camera):
             self._cond.notify_all()
 
     def read(self, timeout_s: float) -> RGBDFrame:
-        if self._thread is None and self._end is None:
-            raise DeviceError(f"{self._describe()} read before start(); call start() first")
+        """The oldest queued frame. While the camera reconnects this waits like any read: a frame from the reopened
+        stream, or DeviceTimeout; DeviceDisconnected only once the camera has ended (budget spent, closed, end of
+        the recording) and the queue is empty."""
         with self._cond:
+            if self._state == NOT_STARTED:
+                raise DeviceError(f"{self._describe()} read before start(); call start() first")
             if not self._cond.wait_for(lambda: self._queue or self._end is not None, timeout=timeout_s):
-                raise DeviceTimeout(f"{self._describe()}: no frame within {timeout_s:.3f} s")
+                doing = ""
+                if self._state == RECONNECTING:
+                    doing = f" (reconnecting: attempt {self._reconnect_attempt} of {self.config.reconnect_attempts})"
+                raise DeviceTimeout(f"{self._describe()}: no frame within {timeout_s:.3f} s{doing}")
             if self._queue:
                 return self._queue.popleft()
             raise self._end
