@@ -18,6 +18,9 @@ from functools import cached_property
 
 import numpy as np
 
+from retarget.optimizers.kinematics import KinematicChain, UrdfJoint
+from retarget.rotations import matrix_to_quat_wxyz as matrix_to_quat
+from retarget.rotations import matrix_to_rpy, rpy_to_matrix
 from retarget.tactile_layout import (
     FINGERS,
     PAD_NAMES,
@@ -276,45 +279,6 @@ _PAD_MOUNT_DATA = {
 # ----------------------------------------------------------------------------------------------------------------------
 # Small geometry helpers
 # ----------------------------------------------------------------------------------------------------------------------
-def rpy_to_matrix(rpy) -> np.ndarray:
-    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def matrix_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
-    pitch = float(np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])))
-    if np.hypot(R[0, 0], R[1, 0]) < 1e-9:  # gimbal lock: put everything in roll
-        return float(np.arctan2(-R[1, 2], R[1, 1])), pitch, 0.0
-    return float(np.arctan2(R[2, 1], R[2, 2])), pitch, float(np.arctan2(R[1, 0], R[0, 0]))
-
-
-def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0."""
-    m = np.asarray(R, dtype=float)
-    t = np.trace(m)
-    if t > 0:
-        s = 2.0 * np.sqrt(t + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
 def make_transform(xyz, R) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
@@ -359,13 +323,6 @@ class MjcfOptions:
     pad_solref: tuple[float, float] = (0.005, 1.0)  # stiffer contact for the tactile pads (time constant, damping)
 
 
-@dataclass(frozen=True)
-class _Joint:
-    spec: JointSpec
-    origin: np.ndarray  # (4, 4) parent -> joint frame at q = 0
-    axis: np.ndarray  # (3,) unit, in the joint frame
-
-
 class LeapHandModel:
     """Kinematics, limits, tactile pad mounts and MJCF/URDF emitters for one LEAP hand (right or left)."""
 
@@ -381,10 +338,10 @@ class LeapHandModel:
         self.lower = np.array([by_name[n].lower for n in JOINT_NAMES], dtype=float)
         self.upper = np.array([by_name[n].upper for n in JOINT_NAMES], dtype=float)
         self.palm_link = _SIDE_DATA[side]["palm"]
-        self._chain = [
-            _Joint(j, make_transform(j.xyz, rpy_to_matrix(j.rpy)), np.array(JOINT_AXIS)) for j in self._topological()
-        ]
-        self._q_index = {n: i for i, n in enumerate(JOINT_NAMES)}
+        self._moving_links = tuple(j.child for j in self._topological())  # every link but the base, tree order
+        joints = [UrdfJoint(j.name, "fixed" if j.is_fixed else "revolute", j.parent, j.child, rpy_to_matrix(j.rpy),
+                            np.array(j.xyz, dtype=float), np.array(JOINT_AXIS)) for j in self.joints]
+        self._kinematics = KinematicChain.from_joints(joints, self.base_link, self._moving_links, JOINT_NAMES)
 
     # -- structure -----------------------------------------------------------------------------------------------------
     def _topological(self) -> list[JointSpec]:
@@ -427,14 +384,9 @@ class LeapHandModel:
     def forward_kinematics(self, q) -> dict[str, np.ndarray]:
         """q (..., 16) -> {link name: (..., 4, 4) pose in the base frame}, for every link of the model."""
         q = self._check_q(q)
-        batch = q.shape[:-1]
-        eye = np.broadcast_to(np.eye(4), batch + (4, 4))
-        poses = {self.base_link: eye.copy()}
-        for joint in self._chain:
-            T = poses[joint.spec.parent] @ joint.origin
-            if not joint.spec.is_fixed:
-                T = T @ _axis_rotation(joint.axis, q[..., self._q_index[joint.spec.name]])
-            poses[joint.spec.child] = T
+        link_poses = self._kinematics.poses(q)
+        poses = {self.base_link: np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4)).copy()}
+        poses.update({link: link_poses[..., i, :, :] for i, link in enumerate(self._moving_links)})
         return poses
 
     def fingertip_positions(self, q) -> np.ndarray:
@@ -579,15 +531,3 @@ class LeapHandModel:
         return (f'<mujoco model="leap_hand_{self.side}">\n<compiler angle="radian"/>\n<worldbody>\n'
                 f'{self.mjcf_body(name_prefix, options)}</worldbody>\n</mujoco>\n')
 
-
-def _axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) homogeneous rotations about a fixed unit axis by angles (...,) (Rodrigues)."""
-    angle = np.asarray(angle, dtype=float)
-    c, s = np.cos(angle)[..., None, None], np.sin(angle)[..., None, None]
-    x, y, z = axis
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    R = np.eye(3) + s * K + (1.0 - c) * (K @ K)
-    T = np.zeros(angle.shape + (4, 4))
-    T[..., :3, :3] = R
-    T[..., 3, 3] = 1.0
-    return T

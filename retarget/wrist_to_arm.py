@@ -14,84 +14,28 @@ wrist and the current command.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from retarget.config import WristToArmConfig
+from retarget.rotations import matrix_to_quat_wxyz as rotation_to_quaternion
+from retarget.rotations import matrix_to_pose7, pose7_to_matrix
+from retarget.rotations import matrix_to_rotvec as rotation_log
+from retarget.rotations import quat_wxyz_to_matrix as quaternion_to_rotation
+from retarget.rotations import rotvec_to_matrix as rotation_exp
 
 _EPS = 1e-12
 
 
-def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> (qw, qx, qy, qz), qw >= 0."""
-    m = rotation
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def quaternion_to_rotation(quaternion) -> np.ndarray:
-    w, x, y, z = np.asarray(quaternion, dtype=np.float64) / np.linalg.norm(quaternion)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def rotation_log(rotation: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> rotation vector (axis * angle)."""
-    cos_angle = np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)
-    angle = math.acos(cos_angle)
-    if angle < 1e-9:
-        return np.zeros(3)
-    if math.pi - angle < 1e-6:  # near pi: R = 2 a a^T - I, take the best-conditioned column of (R + I) / 2
-        outer = (rotation + np.eye(3)) / 2.0
-        i = int(np.argmax(np.diag(outer)))
-        axis = outer[:, i] / math.sqrt(max(outer[i, i], _EPS))
-        return axis / np.linalg.norm(axis) * angle
-    w = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
-    return w * (angle / (2.0 * math.sin(angle)))
-
-
-def rotation_exp(rotvec: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(rotvec))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = rotvec / angle
-    skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * skew + (1.0 - math.cos(angle)) * (skew @ skew)
-
-
 def pose_to_vector(pose: np.ndarray) -> np.ndarray:
     """(4, 4) -> (7,) x, y, z, qw, qx, qy, qz (the `Arm.command_tcp` format)."""
-    return np.concatenate([pose[:3, 3], rotation_to_quaternion(pose[:3, :3])])
+    return matrix_to_pose7(pose)
 
 
 def vector_to_pose(vector) -> np.ndarray:
     vector = np.asarray(vector, dtype=np.float64)
     if vector.shape != (7,):
         raise ValueError(f"expected a (7,) pose x, y, z, qw, qx, qy, qz, got shape {vector.shape}")
-    pose = np.eye(4)
-    pose[:3, :3] = quaternion_to_rotation(vector[3:])
-    pose[:3, 3] = vector[:3]
-    return pose
+    return pose7_to_matrix(vector)
 
 
 def _as_pose(pose, what: str) -> np.ndarray:

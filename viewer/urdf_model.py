@@ -1,7 +1,8 @@
 """The hand model an episode carries (its URDF attachment): link geometry and batched forward kinematics.
 
 The viewer animates the hand from `/hand/state` by computing every link's pose in the hand base for all samples at
-once (numpy, one pass over the joint tree) and logging one `Transform3D` column per link. Parsing the attached URDF,
+once (the project's one forward kinematics, `retarget.optimizers.kinematics.KinematicChain`) and logging one
+`Transform3D` column per link. Parsing the attached URDF,
 rather than rebuilding the model from code, renders exactly the hand that was recorded.
 """
 
@@ -11,6 +12,9 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from retarget.optimizers.kinematics import KinematicChain, UrdfJoint
+from retarget.rotations import rpy_to_matrix
 
 DEFAULT_RGBA = (0.6, 0.6, 0.6, 1.0)
 MOVING_JOINT_TYPES = ("revolute", "continuous", "prismatic")
@@ -48,6 +52,7 @@ class UrdfModel:
     links: list[str]
     visuals: dict[str, list[Visual]] = field(default_factory=dict)
     joints: list[Joint] = field(default_factory=list)  # topological order from the root
+    _chains: dict[tuple[str, ...], KinematicChain] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def moving_joints(self) -> list[str]:
@@ -59,44 +64,18 @@ class UrdfModel:
         q = np.atleast_2d(np.asarray(q, dtype=float))
         if q.shape[1] != len(names):
             raise ValueError(f"joint values have {q.shape[1]} columns for {len(names)} joint names")
-        column = {name: i for i, name in enumerate(names)}
-        n = q.shape[0]
-        poses = {self.root: np.broadcast_to(np.eye(4), (n, 4, 4)).copy()}
-        for joint in self.joints:
-            T = poses[joint.parent] @ joint.origin
-            if joint.kind in MOVING_JOINT_TYPES and joint.name in column:
-                values = q[:, column[joint.name]]
-                if joint.kind == "prismatic":
-                    motion = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-                    motion[:, :3, 3] = values[:, None] * joint.axis
-                else:
-                    motion = axis_rotations(joint.axis, values)
-                T = T @ motion
-            poses[joint.child] = T
+        names = tuple(names)
+        chain = self._chains.get(names)
+        if chain is None:
+            joints = [UrdfJoint(j.name, j.kind if j.kind in MOVING_JOINT_TYPES else "fixed", j.parent, j.child,
+                                j.origin[:3, :3], j.origin[:3, 3], j.axis) for j in self.joints]
+            chain = KinematicChain.from_joints(joints, self.root, [j.child for j in self.joints], names,
+                                               missing_joints_at_zero=True)
+            self._chains[names] = chain
+        link_poses = chain.poses(q)
+        poses = {self.root: np.broadcast_to(np.eye(4), (q.shape[0], 4, 4)).copy()}
+        poses.update({link: link_poses[:, i] for i, link in enumerate(chain.link_names)})
         return poses
-
-
-def rpy_matrix(rpy) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes): R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def axis_rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) rotations by `angles` (N,) about one unit axis (Rodrigues, vectorised)."""
-    angles = np.asarray(angles, dtype=float)
-    x, y, z = axis
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
-    T = np.zeros((angles.shape[0], 4, 4))
-    T[:, :3, :3] = np.eye(3) + s * K + (1.0 - c) * (K @ K)
-    T[:, 3, 3] = 1.0
-    return T
 
 
 def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
@@ -111,7 +90,7 @@ def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
 def _origin(element) -> np.ndarray:
     T = np.eye(4)
     if element is not None:
-        T[:3, :3] = rpy_matrix(_floats(element.get("rpy"), (0.0, 0.0, 0.0)))
+        T[:3, :3] = rpy_to_matrix(_floats(element.get("rpy"), (0.0, 0.0, 0.0)))
         T[:3, 3] = _floats(element.get("xyz"), (0.0, 0.0, 0.0))
     return T
 

@@ -16,6 +16,7 @@ from adaptac_collect.devices.base import (
     OperatorHandFrame,
     TactileFrame,
 )
+from retarget import rotations
 from retarget.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
 
 DEFAULT_JPEG_QUALITY = 90
@@ -101,20 +102,12 @@ def intrinsics_from_calibration(message, depth_scale_m: float) -> CameraIntrinsi
 # ---- transforms ---------------------------------------------------------------------------------------------------
 def matrix_to_pose7(matrix: np.ndarray) -> np.ndarray:
     """4x4 -> (x, y, z, qw, qx, qy, qz)."""
-    from scipy.spatial.transform import Rotation  # lazy: 0.2 s of start-up that most commands never need
-
-    x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
-    return np.array([*matrix[:3, 3], w, x, y, z])
+    return rotations.matrix_to_pose7(matrix)
 
 
 def pose7_to_matrix(pose: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    pose = np.asarray(pose, dtype=float)
-    matrix = np.eye(4)
-    matrix[:3, :3] = Rotation.from_quat([pose[4], pose[5], pose[6], pose[3]]).as_matrix()
-    matrix[:3, 3] = pose[:3]
-    return matrix
+    """(x, y, z, qw, qx, qy, qz) -> 4x4."""
+    return rotations.pose7_to_matrix(pose)
 
 
 def transforms_message(transforms: list[tuple[str, str, np.ndarray]], time_ns: int):
@@ -236,7 +229,7 @@ def action_message(values: np.ndarray, time_ns: int, source: str):
 
 def rotation_6d(matrix3: np.ndarray) -> np.ndarray:
     """First two columns of a rotation matrix, column-major (x-axis then y-axis): the 6-D rotation of the action."""
-    return np.concatenate([matrix3[:, 0], matrix3[:, 1]])
+    return rotations.rotation_to_6d(matrix3)
 
 
 def action_vector(tcp_pose7: np.ndarray, hand_q: np.ndarray) -> np.ndarray:

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from retarget import rotations
+
 POSE_SIZE = 7
 QUATERNION_NORM_TOLERANCE = 1e-3  # a unit quaternion from a solver is rarely normalised to better than this
 
@@ -77,24 +79,12 @@ def normalized_pose(pose: np.ndarray) -> np.ndarray:
 
 def quaternion_angle(q_from: np.ndarray, q_to: np.ndarray) -> float:
     """Rotation angle (rad, in [0, pi]) between two unit quaternions (w, x, y, z)."""
-    dot = abs(float(np.dot(q_from, q_to)))
-    return 2.0 * float(np.arccos(min(1.0, dot)))
+    return rotations.quaternion_angle(q_from, q_to)
 
 
 def slerp(q_from: np.ndarray, q_to: np.ndarray, fraction: float) -> np.ndarray:
     """Spherical interpolation along the shorter arc between unit quaternions (w, x, y, z)."""
-    q_from = np.asarray(q_from, dtype=np.float64)
-    q_to = np.asarray(q_to, dtype=np.float64)
-    dot = float(np.dot(q_from, q_to))
-    if dot < 0.0:
-        q_to, dot = -q_to, -dot
-    dot = min(1.0, dot)
-    theta = np.arccos(dot)
-    if theta < 1e-9:
-        result = q_from + fraction * (q_to - q_from)
-    else:
-        result = (np.sin((1.0 - fraction) * theta) * q_from + np.sin(fraction * theta) * q_to) / np.sin(theta)
-    return result / np.linalg.norm(result)
+    return rotations.slerp_wxyz(q_from, q_to, fraction)
 
 
 class JointRateLimiter:

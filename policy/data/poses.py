@@ -1,6 +1,6 @@
 """Conversions between the 25-D action (xyz + 6-D rotation + 16 joints) and 4x4 TCP poses, and between frames.
 
-The 6-D rotation is the first two COLUMNS of R (``adaptac_collect.contract.codec.rotation_6d``), the project's convention.
+The 6-D rotation is the first two COLUMNS of R (``retarget.rotations.rotation_to_6d``), the project's convention.
 """
 
 from __future__ import annotations
@@ -8,22 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from policy.data.normalize import JOINTS, ROT6D, XYZ
-
-
-def rotation_from_6d(r6: np.ndarray) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two columns, third = cross product (Zhou et al. 2019)."""
-    r6 = np.asarray(r6, dtype=np.float64)
-    a, b = r6[..., 0:3], r6[..., 3:6]
-    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b - (x * b).sum(axis=-1, keepdims=True) * x
-    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    z = np.cross(x, y)
-    return np.stack([x, y, z], axis=-1)
-
-
-def rotation_to_6d(rotation: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 6) = [first column, second column]."""
-    return np.concatenate([rotation[..., :, 0], rotation[..., :, 1]], axis=-1)
+from retarget.rotations import rotation_from_6d, rotation_to_6d
 
 
 def action_poses(actions: np.ndarray) -> np.ndarray:
