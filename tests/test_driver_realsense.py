@@ -16,13 +16,14 @@ except ImportError as exc:  # pragma: no cover - depends on the machine
         allow_module_level=True,
     )
 
-from fakes.realsense_recording import record_synthetic_rgbd, synthetic_frame  # noqa: E402
+from fakes.realsense_recording import SyntheticScene, record_synthetic_rgbd, synthetic_frame  # noqa: E402
 
 from adaptac_collect.devices.base import DeviceDisconnected, DeviceError, DeviceTimeout  # noqa: E402
 from adaptac_collect.devices.real_config import RealSenseConfig  # noqa: E402
 from adaptac_collect.devices.realsense import RealSenseCamera, open_realsense_cameras  # noqa: E402
 
 FPS = 30
+ALIGN_EDGE_MARGIN_PX = 2  # pixels next to the plate's outline: align's rounding and the plate's depth shadow
 SKIPPED = (12, 13)
 NUMBERS = [n for n in range(30) if n not in SKIPPED]
 
@@ -58,12 +59,19 @@ def test_playback_frames_intrinsics_and_timestamps(recording):
     assert len(frames) >= len(NUMBERS) - 3  # playback may lose a frame at start-up, never in the middle
     numbers = [f.frame_index for f in frames]
     assert numbers == sorted(set(numbers)) and numbers[-1] == NUMBERS[-1]
+    scene = SyntheticScene()
+    reliable = scene.away_from_plate_edges(ALIGN_EDGE_MARGIN_PX)
     for frame in frames:
         spec = synthetic_frame(frame.frame_index, FPS)
         assert frame.color.shape == (48, 64, 3) and frame.color.dtype == np.uint8
-        assert np.abs(frame.color[24, 32].astype(int) - spec.color).max() <= 2
+        np.testing.assert_array_equal(frame.color, scene.color_image(spec))  # the colour image as the camera saw it
         assert frame.depth.shape == (48, 64) and frame.depth.dtype == np.uint16
-        assert frame.depth[24, 32] == spec.depth_mm  # depth aligned to colour
+        # Depth aligned to colour: at every colour pixel clear of the plate's outline, the depth of what that
+        # colour pixel shows (plate or wall). The depth imager's own image differs there (other lens, principal
+        # point and position), so this holds only if librealsense's align ran with the recorded calibration.
+        expected = scene.depth_seen_from_color(spec)
+        np.testing.assert_array_equal(frame.depth[reliable], expected[reliable])
+        assert np.count_nonzero(scene.depth_image(spec)[reliable] != expected[reliable]) > 50  # unaligned != aligned
     assert stats["dropped"] == len(SKIPPED)  # the gap in frame numbers
     assert stats["timestamp_domain"] == "hardware_clock"
     device_times = np.array([f.device_time_ns for f in frames], dtype=np.int64)

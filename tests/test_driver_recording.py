@@ -39,8 +39,9 @@ CAMERA_FPS = 30
 CAMERA_FRAMES = 45  # 1.5 s of playback
 CAMERA_WIDTH, CAMERA_HEIGHT = 64, 48
 CAMERA_FX = 50.0  # what fakes.realsense_recording writes by default
-MAX_ALIGN_SEAMS = 10  # empty rows + columns align may leave in a 64x48 depth image (6 seen at 940 mm)
-JPEG_TOLERANCE = 4  # flat colour through JPEG at the recorder's quality, per channel
+ALIGN_EDGE_MARGIN_PX = 2  # pixels next to the plate's outline: align's rounding and the plate's depth shadow
+JPEG_EDGE_MARGIN_PX = 4  # JPEG rings next to the plate's edge; the median of a flat region keeps its colour
+JPEG_TOLERANCE = 4  # per channel, on that median (adjacent frames differ by 8)
 TACTILE_CYCLES = 120  # board cycles at 100 Hz before the unplug
 TACTILE_RATE_HZ = 100.0
 TACTILE_IDLE_GAP_S = 0.004
@@ -120,7 +121,7 @@ def camera_recording(tmp_path_factory) -> Path:
 
 
 def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path):
-    from fakes.realsense_recording import DEPTH_BASE_MM, synthetic_frame
+    from fakes.realsense_recording import DEPTH_BASE_MM, PLATE_COLOR, SyntheticScene, synthetic_frame
 
     from adaptac_collect.devices.real_config import RealSenseConfig
     from adaptac_collect.devices.realsense import RealSenseCamera
@@ -153,24 +154,24 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
     assert len(colors) == len(depths) == camera.frames  # every frame the driver delivered is in the episode
     skipped = stats[color_topic].device_dropped
     assert len(colors) + skipped >= CAMERA_FRAMES - 3  # playback may lose a frame at start-up
+    scene = SyntheticScene(CAMERA_WIDTH, CAMERA_HEIGHT, CAMERA_FX)
+    reliable = scene.away_from_plate_edges(ALIGN_EDGE_MARGIN_PX)
+    wall, plate = reliable & ~scene.plate_in_color(), reliable & scene.plate_in_color()
+    jpeg_wall, jpeg_plate = (scene.away_from_plate_edges(JPEG_EDGE_MARGIN_PX) & m for m in (wall, plate))
     numbers = []
     for color_sample, depth_sample in zip(colors, depths):
         assert color_sample.log_time_ns == depth_sample.log_time_ns
         depth = codec.decode_depth(depth_sample.message)
         assert depth.shape == (CAMERA_HEIGHT, CAMERA_WIDTH)
-        # 0 = no depth. librealsense's align-to-colour leaves whole rows / columns empty where its reprojection
-        # rounds past a pixel seam (more of them the farther the depth); anything else would be lost data.
-        holes = depth == 0
-        seam_rows, seam_cols = holes.all(axis=1), holes.all(axis=0)
-        assert not np.any(holes & ~seam_rows[:, None] & ~seam_cols[None, :])
-        assert seam_rows.sum() + seam_cols.sum() <= MAX_ALIGN_SEAMS
-        measured = depth[~holes]
-        number = (int(measured[0]) - DEPTH_BASE_MM) // 10  # the fake encodes the frame number in the depth
+        number = (int(depth[wall][0]) - DEPTH_BASE_MM) // 10  # the fake encodes the frame number in the wall's depth
         spec = synthetic_frame(number, CAMERA_FPS)
-        assert np.all(measured == spec.depth_mm)
+        # depth aligned to colour, losslessly: plate and wall where the colour image shows them
+        np.testing.assert_array_equal(depth[reliable], scene.depth_seen_from_color(spec)[reliable])
         color = codec.decode_color(color_sample.message)
         assert color.shape == (CAMERA_HEIGHT, CAMERA_WIDTH, 3)
-        assert np.abs(color.astype(int) - spec.color).max() <= JPEG_TOLERANCE, (number, color[0, 0], spec.color)
+        for region, rgb in ((jpeg_wall, spec.color), (jpeg_plate, PLATE_COLOR)):
+            median = np.median(color[region].astype(int), axis=0)
+            assert np.abs(median - rgb).max() <= JPEG_TOLERANCE, (number, median, rgb)
         numbers.append(number)
     assert numbers == sorted(set(numbers)) and numbers[-1] == CAMERA_FRAMES - 1  # in order, no repeats, to the end
     gaps = (numbers[-1] - numbers[0] + 1) - len(numbers)
