@@ -13,6 +13,8 @@ from fakes.paxini_board import (
     FakePaxiniGen1Board,
     FakePaxiniGen3Board,
     Gen1StreamPlan,
+    encode_reading,
+    plan_gen1_stream,
 )
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -22,7 +24,6 @@ from adaptac_collect.devices.paxini import (
     FRAME_LENGTH,
     GROUP_EE,
     GROUP_FF,
-    PULP_TAXEL_ORDER,
     TAG_PULP,
     TAG_TIP,
     Gen1StreamParser,
@@ -32,8 +33,8 @@ from adaptac_collect.devices.paxini import (
     load_zero_offset,
     measure_zero_offset,
     save_zero_offset,
-    tactile_zero,
 )
+from adaptac_collect.cli.devices import tactile_zero
 from adaptac_collect.devices.real_config import PaxiniGen1Config, PaxiniGen1PortConfig, PaxiniGen3Config
 from retarget.tactile_layout import PAD_NAMES
 
@@ -41,49 +42,106 @@ pytest.importorskip("serial", reason="pyserial is needed for the PaXini drivers 
 
 
 # ---- frame layout --------------------------------------------------------------------------------------------------
-def test_pulp_frame_decodes_per_reference_layout():
-    """Raw taxel j carries fz = j counts, fx = -1 count: check reorder, signedness and scale by hand."""
+# Which raw slot of a frame carries each tactile_layout taxel (layout k = row k // 3 along the finger, column k % 3),
+# worked out by hand from the reference: raw taxels go column by column (vendor v = column * 5 + row), and the pulp
+# pad's vendor taxel v arrives in raw slot [4, 13, 1, 2, 3, 12, 14, 7, 8, 0, 11, 6, 5, 9, 10][v].
+#   layout:        0  1   2   3  4   5  6  7   8  9  10  11 12 13  14
+#   vendor:        0  5  10   1  6  11  2  7  12  3   8  13  4  9  14
+#   pulp raw slot: 4 12  11  13 14   6  1  7   5  2   8   9  3  0  10
+TIP_RAW_SLOT_OF_LAYOUT = (0, 5, 10, 1, 6, 11, 2, 7, 12, 3, 8, 13, 4, 9, 14)
+PULP_RAW_SLOT_OF_LAYOUT = (4, 12, 11, 13, 14, 6, 1, 7, 5, 2, 8, 9, 3, 0, 10)
+
+
+def _distinct_payload():
+    """Raw slot j: fx = j - 8 (negative for j < 8), fy = 100 + j (0x64...), fz = 0xC0 + j (0xCC at j = 12)."""
     payload = bytearray()
     for j in range(15):
-        payload += bytes([0xFF, j, j])  # fx = -1 (int8), fy = j, fz = j
-    forces = decode_gen1_payload(bytes(payload), "pulp")
-    # layout taxel 0 = row 0, col 0 = vendor taxel 0 (x -4.7, y 3.3) = raw pulp taxel PULP_TAXEL_ORDER[0] = 4
-    assert forces[0].tolist() == pytest.approx([-0.1, 0.4, 0.4])
-    # layout taxel 1 = row 0, col 1 = vendor taxel 5 (x 0, y 3.3) = raw taxel PULP_TAXEL_ORDER[5] = 12
-    assert forces[1, 2] == pytest.approx(1.2)
-    # layout taxel 14 = row 4, col 2 = vendor taxel 14 (x 4.7, y 21.3) = raw taxel 10
-    assert forces[14, 2] == pytest.approx(1.0)
-    assert PULP_TAXEL_ORDER[14] == 10
-    tip = decode_gen1_payload(bytes(payload), "tip")  # tips are not permuted: layout 1 = vendor 5 = raw 5
-    assert tip[1, 2] == pytest.approx(0.5) and tip[3, 2] == pytest.approx(0.1)
+        payload += bytes([(j - 8) & 0xFF, 100 + j, 0xC0 + j])
+    return bytes(payload)
+
+
+@pytest.mark.parametrize("segment, raw_slot_of_layout", [("tip", TIP_RAW_SLOT_OF_LAYOUT), ("pulp", PULP_RAW_SLOT_OF_LAYOUT)])
+def test_every_taxel_lands_where_the_reference_puts_it(segment, raw_slot_of_layout):
+    forces = decode_gen1_payload(_distinct_payload(), segment)
+    for layout, slot in enumerate(raw_slot_of_layout):
+        expected = [(slot - 8) * 0.1, (100 + slot) * 0.1, (0xC0 + slot) * 0.1]
+        np.testing.assert_allclose(forces[layout], expected, atol=1e-5, err_msg=f"{segment} layout taxel {layout}")
+
+
+@pytest.mark.parametrize("segment, raw_slot_of_layout", [("tip", TIP_RAW_SLOT_OF_LAYOUT), ("pulp", PULP_RAW_SLOT_OF_LAYOUT)])
+def test_fake_encoder_follows_the_same_table(segment, raw_slot_of_layout):
+    """The fake board is checked against the hand-made table too, so fake and driver cannot agree on a wrong order."""
+    counts = np.zeros((15, 3), dtype=np.int64)
+    counts[:, 0] = np.arange(15) - 7
+    counts[:, 1] = -np.arange(15)
+    counts[:, 2] = 200 + np.arange(15)
+    frame = encode_reading(segment, GROUP_FF, counts)
+    assert frame[:3] == bytes([TAG_TIP if segment == "tip" else TAG_PULP, GROUP_FF, 0x01])
+    for layout, slot in enumerate(raw_slot_of_layout):
+        fx, fy, fz = frame[3 + 3 * slot : 6 + 3 * slot]
+        assert (fx, fy, fz) == ((layout - 7) & 0xFF, (-layout) & 0xFF, 200 + layout), (segment, layout)
+
+
+def test_signedness_and_scale():
     big = decode_gen1_payload(bytes([0x80, 0x7F, 0xFF] * 15), "tip")
     assert big[0].tolist() == pytest.approx([-12.8, 12.7, 25.5])  # int8, int8, uint8
+    with pytest.raises(ValueError, match="45 bytes"):
+        decode_gen1_payload(bytes(44), "tip")
 
 
-def test_encode_decode_round_trip():
+def test_driver_and_fake_encoders_agree_byte_for_byte():
+    """Two encoders written apart from the same facts; the driver's one replays readings."""
     rng = np.random.default_rng(3)
-    forces = np.round(rng.uniform(-5, 5, size=(15, 3)), 1)
-    forces[:, 2] = np.abs(forces[:, 2])
+    counts = np.stack([rng.integers(-128, 128, 15), rng.integers(-128, 128, 15), rng.integers(0, 256, 15)], axis=1)
     for segment in ("tip", "pulp"):
-        frame = encode_gen1_frame(segment, GROUP_FF, forces)
-        assert len(frame) == FRAME_LENGTH and frame[0] == (TAG_TIP if segment == "tip" else TAG_PULP)
+        frame = encode_gen1_frame(segment, GROUP_FF, counts * 0.1)
+        assert frame == encode_reading(segment, GROUP_FF, counts)
         parser = Gen1StreamParser()
         (parsed,) = parser.feed(frame, 7) + parser.flush()
         assert parsed.segment == segment and parsed.group == GROUP_FF and parsed.host_time_ns == 7
-        np.testing.assert_allclose(parsed.forces(), forces, atol=1e-6)
+        np.testing.assert_array_equal(parsed.forces(), (counts * 0.1).astype(np.float32))
 
 
 def test_parser_rejects_bad_status_and_truncation():
-    forces = np.zeros((15, 3))
-    good = encode_gen1_frame("tip", GROUP_EE, forces)
-    bad_status = encode_gen1_frame("pulp", GROUP_EE, forces, status=0x00)
+    counts = np.zeros((15, 3), dtype=np.int64)
+    good = encode_reading("tip", GROUP_EE, counts)
+    bad_status = encode_reading("pulp", GROUP_EE, counts, status=0x00)
     truncated = good[:30]
     parser = Gen1StreamParser()
     frames = parser.feed(good + bad_status + truncated + good + b"\x11\x22" + good, 1) + parser.finish()
     # good, [bad status], [truncated], good (then garbage follows it: unconfirmed), good (confirmed by the end)
-    assert len(frames) == 2
+    assert [f.raw for f in frames] == [good, good]
     assert parser.stats.frames == 2
     assert parser.stats.malformed == 3  # bad status, truncated, the good frame that ran into garbage
+
+
+# ---- the parser against the fake board's planned streams (false tags everywhere) ----------------------------------
+@pytest.mark.parametrize("false_tags_with_good_status", [False, True])
+def test_parser_delivers_exactly_what_the_fake_board_ledger_says(false_tags_with_good_status):
+    """Many streams full of false tag pairs, cut into random reads, with a pause after every board cycle."""
+    false_tags = 0
+    for seed in range(60):
+        plan = Gen1StreamPlan(cycles=25, seed=seed, truncate_probability=0.15, bad_status_probability=0.05,
+                              false_tags_with_good_status=false_tags_with_good_status, truncate_final_frame=seed % 2 == 0)
+        chunks, ledger = plan_gen1_stream(plan)
+        rng = np.random.default_rng(1000 + seed)
+        parser = Gen1StreamParser()
+        got = []
+        for chunk in chunks:
+            offset = 0
+            while offset < len(chunk):
+                size = int(rng.integers(1, 90))
+                got += parser.feed(chunk[offset : offset + size], 0)
+                offset += size
+            got += parser.flush()  # the board pauses between cycles
+        got += parser.finish()
+        expected = [(f.segment, f.group, f.forces.astype(np.float32).tobytes()) for f in ledger.frames if f.intact]
+        assert [(f.segment, f.group, f.forces().tobytes()) for f in got] == expected, seed
+        assert parser.stats.malformed == ledger.expected_malformed, seed
+        assert parser.stats.garbage_bytes == ledger.expected_garbage_bytes, seed
+        assert ledger.truncated_midstream > 0 and ledger.bad_status > 0
+        false_tags += ledger.false_tags_outside_frames
+    assert false_tags > 100  # resync past false tags was exercised, not just possible
 
 
 # ---- hypothesis: random interleavings ----------------------------------------------------------------------------
@@ -141,11 +199,53 @@ def test_parser_recovers_every_confirmed_frame(stream, cuts):
     assert parser.stats.frames == len(expected)
 
 
-@settings(max_examples=150, deadline=None)
+def _reference_parse(data: bytes, pauses: set[int]):
+    """The module's framing rules applied to the whole stream at once, written apart from the streaming parser.
+
+    A tag pair at i starts a candidate; it is decided by the first of: the board pausing with the candidate's 50
+    bytes in (a pause right after them, or after one more byte that could start a tag: accepted; after one byte that
+    cannot: rejected), two more bytes arriving (accepted only if they are a tag pair), or the end of the stream.
+    An accepted candidate is a frame if its status is 0x01 (else malformed) and the scan jumps 50 bytes; a rejected
+    one is malformed if its status is 0x01 (else garbage) and the scan moves on one byte.
+    """
+
+    def tag_pair_at(k):
+        return k + 1 < len(data) and data[k] in TAG_BYTES and data[k + 1] in (GROUP_EE, GROUP_FF)
+
+    pauses = pauses | {len(data)}
+    frames, malformed, garbage, i = [], 0, 0, 0
+    while i < len(data):
+        if not tag_pair_at(i):
+            garbage, i = garbage + 1, i + 1
+            continue
+        end = i + FRAME_LENGTH
+        status_ok = i + 2 < len(data) and data[i + 2] == 0x01
+        if end > len(data):
+            accepted = False  # cut short by the end of the stream
+        elif end in pauses:
+            accepted = True
+        elif end + 1 in pauses:
+            accepted = data[end] in TAG_BYTES
+        else:
+            accepted = tag_pair_at(end)
+        if accepted:
+            if status_ok:
+                frames.append(bytes(data[i:end]))
+            else:
+                malformed += 1
+            i = end
+        else:
+            malformed, garbage = (malformed + 1, garbage) if status_ok else (malformed, garbage + 1)
+            i += 1
+    return frames, malformed, garbage
+
+
+@settings(max_examples=200, deadline=None)
 @given(
     st.lists(
         st.one_of(
             st.binary(max_size=70),
+            st.sampled_from([b"\xcc\xee", b"\xaa\xff\x01", b"\xcc", b"\xaa\xee\x00"]),  # false frame starts
             st.builds(
                 lambda s: _frame_from(*s),
                 st.tuples(
@@ -158,21 +258,24 @@ def test_parser_recovers_every_confirmed_frame(stream, cuts):
         max_size=12,
     ),
     st.integers(1, 64),
+    st.integers(1, 4),
 )
-def test_parser_survives_arbitrary_bytes(pieces, chunk):
+def test_parser_survives_arbitrary_bytes(pieces, chunk, flush_every):
     data = b"".join(pieces)
     parser = Gen1StreamParser()
-    frames = []
-    for i in range(0, len(data), chunk):
+    frames, pauses = [], set()
+    for number, i in enumerate(range(0, len(data), chunk)):
         frames += parser.feed(data[i : i + chunk], i)
-        if i % (3 * chunk) == 0:
+        if number % flush_every == 0:
             frames += parser.flush()
+            pauses.add(min(i + chunk, len(data)))
     frames += parser.finish()
+    expected_frames, expected_malformed, expected_garbage = _reference_parse(data, pauses)
+    assert [f.raw for f in frames] == expected_frames
+    assert (parser.stats.frames, parser.stats.malformed, parser.stats.garbage_bytes) == (
+        len(expected_frames), expected_malformed, expected_garbage)
     for frame in frames:
-        assert len(frame.raw) == FRAME_LENGTH and frame.raw[0] in TAG_BYTES and frame.raw[2] == 0x01
         assert frame.forces().shape == (15, 3)
-    assert parser.stats.frames == len(frames)
-    assert FRAME_LENGTH * len(frames) + parser.stats.garbage_bytes <= len(data)
 
 
 # ---- the driver against streaming fake boards ------------------------------------------------------------------------
@@ -200,13 +303,17 @@ def test_gen1_stream_with_garbage_truncation_and_unplug():
     sensor.start()
     try:
         plans = [
-            Gen1StreamPlan(cycles=50, rate_hz=100.0, seed=11, unplug_after=True),
+            Gen1StreamPlan(cycles=50, rate_hz=100.0, seed=11, unplug_after=True, bad_status_probability=0.05,
+                           false_tags_with_good_status=True),
             Gen1StreamPlan(cycles=40, rate_hz=60.0, seed=12, unplug_after=False, truncate_final_frame=False),
         ]
-        for board, plan in zip(boards, plans):
-            board.start(plan)
-        for board in boards:
-            board.join()
+        # The second board streams to its end before the first is unplugged: frames that arrive after a port is
+        # gone are not delivered (the sensor has ended), so this order makes every board-1 frame deliverable.
+        boards[1].start(plans[1])
+        boards[1].join()
+        assert boards[1].link.wait_drained()
+        boards[0].start(plans[0])
+        boards[0].join()
         time.sleep(0.2)  # nothing is read until the first port is gone: parsed frames must wait in the queue
         frames = []
         with pytest.raises(DeviceDisconnected, match=boards[0].path):
@@ -224,29 +331,23 @@ def test_gen1_stream_with_garbage_truncation_and_unplug():
         assert frame.device_time_ns == frame.host_time_ns
         for pad in np.flatnonzero(frame.valid):
             seen[pad].add((int(round(frame.forces[pad, ID_TAXEL_CYCLE, 2] * 10)), frame.forces[pad].tobytes()))
+    slot = {(seg, grp): i for i, (seg, grp) in enumerate(CYCLE_ORDER)}
     for port_index, board in enumerate(boards):
         ledger = board.ledger
         port_stats = stats["ports"][board.path]
         intact = [f for f in ledger.frames if f.intact]
         assert port_stats["frames"] == len(intact)
-        assert port_stats["malformed"] == ledger.truncated_midstream + ledger.truncated_final
+        assert port_stats["malformed"] == ledger.expected_malformed
         assert port_stats["garbage_bytes"] == ledger.expected_garbage_bytes
-        assert ledger.truncated_midstream > 0
-        for sent in intact:  # every intact frame reached the consumer, bit-exact
-            pad = _pad_of(port_index, sent.segment, sent.group)
-            expected_forces = sent.forces.astype(np.float32)
-            assert (sent.cycle, expected_forces.tobytes()) in seen[pad], (port_index, sent.cycle, sent.segment)
-        slot = {(seg, grp): i for i, (seg, grp) in enumerate(CYCLE_ORDER)}
-        for sent in intact:
-            pad = _pad_of(port_index, sent.segment, sent.group)
-            code = 10 + 10 * (board.pad_slot_base + slot[(sent.segment, sent.group)])
-            assert sent.forces[ID_TAXEL_PAD, 2] == pytest.approx(code * 0.1)
-        delivered = {(pad, c) for pad in seen for c, _ in seen[pad]}
+        assert ledger.truncated_midstream > 0 and ledger.false_tags_outside_frames > 0
         for sent in ledger.frames:
-            if not sent.intact:  # a truncated frame's reading never appears
-                pad = _pad_of(port_index, sent.segment, sent.group)
-                assert not any(sent.forces.astype(np.float32).tobytes() == b for c, b in seen[pad])
-        assert delivered
+            pad = _pad_of(port_index, sent.segment, sent.group)
+            assert sent.forces[ID_TAXEL_PAD, 2] == pytest.approx(0.1 * (10 + 10 * (board.pad_slot_base + slot[
+                (sent.segment, sent.group)])))
+            # every intact frame reached the consumer on its own pad, bit-exact; no faulty one ever appears
+            delivered = (sent.cycle, sent.forces.astype(np.float32).tobytes()) in seen[pad]
+            assert delivered == sent.intact, (port_index, sent.cycle, sent.segment, sent.fault)
+    assert boards[0].ledger.bad_status > 0
     assert stats["queue_dropped"] == 0
 
 
@@ -269,19 +370,31 @@ def test_gen1_open_failure_names_the_port():
         PaxiniGen1Tactile(config).start()
 
 
+def _rest_readings(ledger, fingers=("thumb", "index")):
+    """The one reading per pad that a constant_readings board repeats, by pad index."""
+    readings = {}
+    for sent in ledger.frames:
+        pad = PAD_NAMES.index(f"{fingers[0] if sent.group == GROUP_EE else fingers[1]}_{sent.segment}")
+        assert pad not in readings or np.array_equal(readings[pad], sent.forces)
+        readings[pad] = sent.forces
+    return readings
+
+
 def test_zero_offset_calibration_round_trip(tmp_path):
     board = FakePaxiniGen1Board()
     config = PaxiniGen1Config(ports=(PaxiniGen1PortConfig(board.path, "thumb", "index"),), idle_gap_s=0.004)
-    rest = Gen1StreamPlan(
-        cycles=120, rate_hz=100.0, truncate_probability=0.0, unplug_after=False, truncate_final_frame=False, seed=5
-    )
-    board.start(rest)
+    rest = Gen1StreamPlan(cycles=120, rate_hz=100.0, truncate_probability=0.0, unplug_after=False,
+                          truncate_final_frame=False, constant_readings=True, seed=5)
     pads = [PAD_NAMES.index(n) for n in ("thumb_tip", "thumb_pulp", "index_tip", "index_pulp")]
     with PaxiniGen1Tactile(config) as sensor:
+        board.start(rest)
         offset = measure_zero_offset(sensor, frames=20, pads=pads, max_wait_s=10.0)
     board.close()
-    assert np.all(offset[[p for p in range(8) if p not in pads]] == 0)
-    assert np.all(offset[pads][..., 2] >= 0) and np.any(offset[pads] != 0)
+    expected_offset = np.zeros((8, 15, 3), dtype=np.float32)
+    for pad, reading in _rest_readings(board.ledger).items():
+        expected_offset[pad] = reading
+    # the mean of 20 identical readings is that reading; pads of no board stay zero
+    np.testing.assert_array_equal(offset, expected_offset)
     path = save_zero_offset(tmp_path / "zero.npz", offset, frames=20)
     np.testing.assert_array_equal(load_zero_offset(path), offset)
 
@@ -303,6 +416,7 @@ def test_zero_offset_calibration_round_trip(tmp_path):
     cycle = 0
     expected = raw_by_cycle[(cycle, "pulp", GROUP_EE)] - offset[pad]
     expected[:, 2] = np.maximum(expected[:, 2], 0)
+    assert np.any(expected[:, 2] == 0) and np.any(expected[:, 2] > 0)  # the clamp at zero is exercised
     np.testing.assert_allclose(frame.forces[pad], expected, atol=1e-5)
 
 
@@ -314,13 +428,16 @@ def test_tactile_zero_command_writes_file(tmp_path):
         "tactile:\n  backend: paxini_gen1\n  gen1:\n    idle_gap_s: 0.004\n    ports:\n"
         f"      - {{path: {board.path}, finger_group_ee: middle, finger_group_ff: ring}}\n"
     )
-    board.start(Gen1StreamPlan(cycles=80, truncate_probability=0.0, unplug_after=False, truncate_final_frame=False))
+    board.start(Gen1StreamPlan(cycles=80, truncate_probability=0.0, unplug_after=False, truncate_final_frame=False,
+                               constant_readings=True))
     written = tactile_zero(rig, frames=10, output=out)
     board.close()
     assert written == out and out.exists()
     offset = load_zero_offset(out)
-    middle_ring = [PAD_NAMES.index(n) for n in ("middle_tip", "middle_pulp", "ring_tip", "ring_pulp")]
-    assert np.any(offset[middle_ring] != 0) and np.all(offset[[0, 1, 2, 3]] == 0)
+    expected_offset = np.zeros((8, 15, 3), dtype=np.float32)
+    for pad, reading in _rest_readings(board.ledger, fingers=("middle", "ring")).items():
+        expected_offset[pad] = reading
+    np.testing.assert_array_equal(offset, expected_offset)  # middle/ring from the board, thumb/index untouched
 
 
 # ---- GEN3 via paxini-sdk ---------------------------------------------------------------------------------------------

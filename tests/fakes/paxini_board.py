@@ -1,13 +1,26 @@
 """Fake PaXini boards on pseudo-terminals, speaking the real wire formats.
 
 `FakePaxiniGen1Board` streams first-generation 50-byte frames in board cycles (pulp/tip of group 0xEE, then of
-0xFF), optionally with leading garbage, truncated frames followed by garbage, and an unplug after the last cycle.
-It records what it sent so a test can tell exactly which frames a correct parser must deliver and reject:
-payload bytes and garbage never contain a frame tag byte (0xCC/0xAA), and a truncated frame plus its garbage is
-always shorter than a frame, so every truncation is detectable from the byte stream alone, whatever the timing.
+0xFF). Its encoder is written here from the protocol facts (docs: TELEOP.md section 5, REAL-ROBO's PaXini stream),
+not taken from the driver, so a test compares two independent readings of the same facts:
 
-`FakePaxiniGen3Board` answers the High-Speed Communication Board's register protocol the way paxini-sdk expects
-(version, active-module bitmap, data type, point counts, auto-push on/off, calibration) and auto-pushes frames.
+    [0] tag 0xCC tip / 0xAA pulp, [1] group 0xEE / 0xFF, [2] status 0x01 when good,
+    [3:48] 15 x (fx int8, fy int8, fz uint8) at 0.1 N per count, [48:50] two bytes nobody interprets;
+    raw taxels list the pad column by column (x = -4.7, 0, +4.7 mm; each column from y = 3.3 to 21.3 mm);
+    the pulp pad's taxel k travels in raw slot PULP_REORDER[k].
+
+Payload bytes, garbage and the trailer are drawn with a bias towards the tag and group bytes (0xCC, 0xAA, 0xEE,
+0xFF), so a stream is full of false tag pairs. `plan_gen1_stream` lays out the whole stream beforehand: optional
+leading garbage (a board plugged in mid-frame), mid-stream truncations followed by garbage, frames with a bad
+status byte, and a final frame cut by the unplug. It redraws any cycle that would make the stream ambiguous to
+every possible parser (no checksum: a false tag pair 50 bytes before a tag pair, or before a pause, is a
+well-formed frame as far as the bytes go), so the ledger knows exactly which frames a correct host delivers and
+rejects, whatever the read timing:
+
+- delivered: the intact frames with status 0x01, bit-exact;
+- malformed: every frame with a bad status byte, and every tag pair followed by status 0x01 in the bytes that are
+  not an intact frame (each truncated frame's own tag; false ones only when `false_tags_with_good_status`);
+- garbage: every other byte that is not part of an intact or bad-status frame.
 """
 
 from __future__ import annotations
@@ -18,31 +31,77 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adaptac_collect.devices.paxini import (
-    FRAME_LENGTH,
-    GROUP_EE,
-    GROUP_FF,
-    STATUS_OFFSET,
-    TAG_PULP,
-    TAG_TIP,
-    encode_gen1_frame,
-)
-from retarget.tactile_layout import FORCE_AXES, TAXELS_PER_PAD
-
 from .pty_link import PtyLink
 
-CYCLE_ORDER = (("pulp", GROUP_EE), ("tip", GROUP_EE), ("pulp", GROUP_FF), ("tip", GROUP_FF))
-SHEAR_COUNT_LIMIT = 50  # counts -50..50 encode to bytes 0..50 and 206..255: never a tag byte
-NORMAL_COUNT_LIMIT = 160  # 0..160 stays below 0xAA
-FORBIDDEN_BYTES = (TAG_TIP, TAG_PULP)
-ID_TAXEL_CYCLE = 0  # taxel whose normal force encodes the cycle number (counts)
-ID_TAXEL_PAD = 1  # taxel whose normal force encodes the pad (counts: 10 + 10 * pad slot)
+# ---- GEN1 wire facts, written out here rather than imported from the driver (see the module docstring) ------------
+FRAME_BYTES = 50
+TIP_TAG = 0xCC
+PULP_TAG = 0xAA
+GROUP_A = 0xEE
+GROUP_B = 0xFF
+STATUS_GOOD = 0x01
+STATUS_BYTE_INDEX = 2
+FIRST_FORCE_BYTE = 3
+TAXELS = 15
+TAXEL_ROWS_ALONG_FINGER = 5
+TAXEL_COLUMNS_ACROSS_FINGER = 3
+NEWTONS_PER_COUNT = 0.1
+PULP_REORDER = (4, 13, 1, 2, 3, 12, 14, 7, 8, 0, 11, 6, 5, 9, 10)
+TAG_BYTES = (TIP_TAG, PULP_TAG)
+GROUP_BYTES = (GROUP_A, GROUP_B)
+TAG_LIKE_BYTES = TAG_BYTES + GROUP_BYTES
+
+CYCLE_ORDER = (("pulp", GROUP_A), ("tip", GROUP_A), ("pulp", GROUP_B), ("tip", GROUP_B))
+ID_TAXEL_CYCLE = 0  # layout taxel whose normal force encodes the cycle number (counts, below 0xAA)
+ID_TAXEL_PAD = 1  # layout taxel whose normal force encodes the pad (counts: 10 + 10 * pad slot)
+CYCLE_ID_MODULUS = 161  # cycle ids 0..160 stay below 0xAA
+TAG_LIKE_PROBABILITY = 0.3  # share of random bytes drawn from TAG_LIKE_BYTES: about one false tag pair per frame
+MAX_REDRAWS = 10_000
 
 
-def tag_free_bytes(rng: np.random.Generator, count: int) -> bytes:
-    data = rng.integers(0, 256, size=count, dtype=np.int64)
-    data[np.isin(data, FORBIDDEN_BYTES)] = 0x55
+def layout_taxel_of_raw_slot(segment: str) -> tuple[int, ...]:
+    """For each of the 15 raw slots of a frame, the tactile_layout taxel (row-major, row along the finger) it carries.
+
+    Built from the physical grid, one taxel at a time: raw (vendor) taxel v sits in column v // 5, row v % 5; the
+    layout numbers taxels row * 3 + column; pulp frames carry vendor taxel v in slot PULP_REORDER[v].
+    """
+    table = [-1] * TAXELS
+    for vendor in range(TAXELS):
+        column, row = divmod(vendor, TAXEL_ROWS_ALONG_FINGER)
+        layout = row * TAXEL_COLUMNS_ACROSS_FINGER + column
+        slot = vendor if segment == "tip" else PULP_REORDER[vendor]
+        table[slot] = layout
+    assert sorted(table) == list(range(TAXELS)), table  # a permutation, or the fake itself is wrong
+    return tuple(table)
+
+
+def encode_reading(segment: str, group: int, counts: np.ndarray, status: int = STATUS_GOOD,
+                   trailer: bytes = b"\x00\x00") -> bytes:
+    """A 50-byte frame for integer force counts (15, 3) in layout order: shear -128..127, normal 0..255."""
+    counts = np.asarray(counts, dtype=np.int64)
+    if counts.shape != (TAXELS, 3):
+        raise ValueError(f"a GEN1 reading has (15, 3) counts, got {counts.shape}")
+    if counts[:, :2].min() < -128 or counts[:, :2].max() > 127 or counts[:, 2].min() < 0 or counts[:, 2].max() > 255:
+        raise ValueError("GEN1 counts out of range: shear -128..127 (int8), normal 0..255 (uint8)")
+    if len(trailer) != FRAME_BYTES - FIRST_FORCE_BYTE - 3 * TAXELS:
+        raise ValueError(f"the GEN1 trailer has 2 bytes, got {len(trailer)}")
+    frame = bytearray([TIP_TAG if segment == "tip" else PULP_TAG, group, status])
+    for layout in layout_taxel_of_raw_slot(segment):
+        fx, fy, fz = (int(v) for v in counts[layout])
+        frame += bytes([fx & 0xFF, fy & 0xFF, fz])  # two's complement for the signed shear bytes
+    return bytes(frame + trailer)
+
+
+def biased_bytes(rng: np.random.Generator, count: int) -> bytes:
+    """Random bytes, about 30 % of them tag or group bytes, so false tag pairs are common."""
+    data = rng.integers(0, 256, size=count)
+    tag_like = rng.random(count) < TAG_LIKE_PROBABILITY
+    data[tag_like] = rng.choice(TAG_LIKE_BYTES, size=int(tag_like.sum()))
     return bytes(data.astype(np.uint8))
+
+
+def tag_pair_positions(data: bytes | bytearray, start: int, end: int) -> list[int]:
+    return [q for q in range(start, min(end, len(data) - 1)) if data[q] in TAG_BYTES and data[q + 1] in GROUP_BYTES]
 
 
 @dataclass
@@ -51,7 +110,8 @@ class SentFrame:
     segment: str
     group: int
     forces: np.ndarray  # (15, 3) newtons in layout order, exactly representable
-    intact: bool
+    intact: bool  # complete with status 0x01: a correct host delivers it
+    fault: str = ""  # "", "truncated", "truncated_final" or "bad_status"
 
 
 @dataclass
@@ -61,6 +121,9 @@ class Gen1StreamPlan:
     leading_garbage: int = 37  # garbage bytes before the first frame (a board plugged in mid-frame)
     truncate_probability: float = 0.08
     garbage_after_truncation_max: int = 9
+    bad_status_probability: float = 0.0  # complete frames whose status byte is not 0x01
+    false_tags_with_good_status: bool = False  # false tag pairs outside intact frames may be followed by 0x01
+    constant_readings: bool = False  # every cycle repeats the same reading per pad (a hand at rest); no cycle id
     unplug_after: bool = True  # unplug after the last cycle ...
     truncate_final_frame: bool = True  # ... in the middle of one more frame
     seed: int = 0
@@ -71,7 +134,153 @@ class Gen1Ledger:
     frames: list[SentFrame] = field(default_factory=list)
     truncated_midstream: int = 0
     truncated_final: int = 0
+    bad_status: int = 0
+    expected_malformed: int = 0
     expected_garbage_bytes: int = 0
+    false_tags_outside_frames: int = 0  # false tag pairs the host had to scan past
+    redraws: int = 0  # cycles redrawn because they would have been ambiguous
+
+
+@dataclass
+class _Layout:
+    """The stream so far: bytes, the ranges outside complete frames, and where the board pauses."""
+
+    data: bytearray = field(default_factory=bytearray)
+    outside: list[tuple[int, int]] = field(default_factory=list)  # [start, end) not in an intact/bad-status frame
+    pauses: list[int] = field(default_factory=list)  # stream offsets after which the board goes quiet
+
+
+def _ambiguities(layout: _Layout, check_from: int, allow_good_status: bool, real_tags: set[int]) -> list[int]:
+    """Tag pairs outside frames (at or after `check_from`) that some reading of the bytes would take as a frame."""
+    data, pauses = layout.data, set(layout.pauses)
+    bad = []
+    for start, end in layout.outside:
+        if end <= check_from:
+            continue
+        for q in tag_pair_positions(data, max(start, check_from), end):
+            after = q + FRAME_BYTES
+            looks_confirmed = (
+                (after + 2 <= len(data) and data[after] in TAG_BYTES and data[after + 1] in GROUP_BYTES)
+                or after in pauses  # the board goes quiet right after 50 bytes
+                or (after + 1 in pauses and data[after] in TAG_BYTES)  # ... or after a lone tag byte
+            )
+            status_is_good = q + STATUS_BYTE_INDEX < len(data) and data[q + STATUS_BYTE_INDEX] == STATUS_GOOD
+            if looks_confirmed or (status_is_good and not allow_good_status and q not in real_tags):
+                bad.append(q)
+    return bad
+
+
+class _StreamBuilder:
+    def __init__(self, plan: Gen1StreamPlan, pad_slot_base: int):
+        self.plan = plan
+        self.pad_slot_base = pad_slot_base
+        self.rng = np.random.default_rng(plan.seed)
+        self.layout = _Layout()
+        self.ledger = Gen1Ledger()
+        self.real_tags: set[int] = set()  # offsets of truncated frames' own tags
+        self.chunks: list[bytes] = []
+        self.rest_counts: dict[int, np.ndarray] = {}
+
+    def counts_for(self, cycle: int, slot: int) -> np.ndarray:
+        if self.plan.constant_readings:
+            if slot not in self.rest_counts:
+                self.rest_counts[slot] = self._random_counts(0, slot)
+            return self.rest_counts[slot].copy()
+        return self._random_counts(cycle, slot)
+
+    def _random_counts(self, cycle: int, slot: int) -> np.ndarray:
+        raw = np.frombuffer(biased_bytes(self.rng, 3 * TAXELS), dtype=np.uint8).reshape(TAXELS, 3)
+        counts = raw.astype(np.int64)
+        counts[:, :2] = np.where(counts[:, :2] >= 128, counts[:, :2] - 256, counts[:, :2])  # any byte is an int8
+        counts[ID_TAXEL_CYCLE, 2] = cycle % CYCLE_ID_MODULUS
+        counts[ID_TAXEL_PAD, 2] = 10 + 10 * (self.pad_slot_base + slot)
+        return counts
+
+    def _draw_chunk(self, cycle: int, lead: int, final_fragment: bool):
+        """One chunk's bytes, its outside-frame ranges (relative), sent frames and truncated tag offsets."""
+        plan, rng = self.plan, self.rng
+        chunk = bytearray(biased_bytes(rng, lead))
+        outside = [(0, lead)] if lead else []
+        sent, tags, faults = [], [], {"truncated": 0, "bad_status": 0}
+        slots = [CYCLE_ORDER[0]] if final_fragment else CYCLE_ORDER
+        for slot, (segment, group) in enumerate(slots):
+            counts = self.counts_for(cycle, slot)
+            forces = counts * NEWTONS_PER_COUNT
+            if final_fragment:  # the cable is pulled mid-frame
+                frame = encode_reading(segment, group, counts, trailer=biased_bytes(rng, 2))
+                length = int(rng.integers(STATUS_BYTE_INDEX + 1, FRAME_BYTES - 2))
+                tags.append(len(chunk))
+                outside.append((len(chunk), len(chunk) + length))
+                chunk += frame[:length]
+                sent.append(SentFrame(cycle, segment, group, forces, intact=False, fault="truncated_final"))
+            elif rng.random() < plan.truncate_probability:
+                frame = encode_reading(segment, group, counts, trailer=biased_bytes(rng, 2))
+                length = int(rng.integers(STATUS_BYTE_INDEX + 1, FRAME_BYTES - plan.garbage_after_truncation_max))
+                garbage = int(rng.integers(0, plan.garbage_after_truncation_max + 1))
+                tags.append(len(chunk))
+                outside.append((len(chunk), len(chunk) + length + garbage))
+                chunk += frame[:length] + biased_bytes(rng, garbage)
+                faults["truncated"] += 1
+                sent.append(SentFrame(cycle, segment, group, forces, intact=False, fault="truncated"))
+            elif rng.random() < plan.bad_status_probability:
+                status = int(rng.choice([0x00, 0x02, 0x80, 0xFF]))
+                chunk += encode_reading(segment, group, counts, status=status, trailer=biased_bytes(rng, 2))
+                faults["bad_status"] += 1
+                sent.append(SentFrame(cycle, segment, group, forces, intact=False, fault="bad_status"))
+            else:
+                chunk += encode_reading(segment, group, counts, trailer=biased_bytes(rng, 2))
+                sent.append(SentFrame(cycle, segment, group, forces, intact=True))
+        return bytes(chunk), outside, sent, tags, faults
+
+    def add_chunk(self, cycle: int, lead: int = 0, final_fragment: bool = False) -> None:
+        layout, base = self.layout, len(self.layout.data)
+        for attempt in range(MAX_REDRAWS):
+            chunk, outside, sent, tags, faults = self._draw_chunk(cycle, lead, final_fragment)
+            trial = _Layout(layout.data + chunk, layout.outside + [(base + a, base + b) for a, b in outside],
+                            layout.pauses + [base + len(chunk)])
+            real_tags = self.real_tags | {base + t for t in tags}
+            # Tag pairs within 52 bytes before the old end were waiting for these bytes; check them again.
+            if not _ambiguities(trial, max(0, base - FRAME_BYTES - 2), self.plan.false_tags_with_good_status,
+                                real_tags):
+                break
+            self.ledger.redraws += 1
+        else:
+            raise RuntimeError(f"fake PaXini board: no unambiguous draw for cycle {cycle} in {MAX_REDRAWS} tries")
+        self.layout, self.real_tags = trial, real_tags
+        self.chunks.append(chunk)
+        ledger = self.ledger
+        ledger.frames += sent
+        ledger.truncated_midstream += faults["truncated"]
+        ledger.bad_status += faults["bad_status"]
+        ledger.truncated_final += int(final_fragment)
+
+    def finish(self) -> tuple[list[bytes], Gen1Ledger]:
+        data, ledger = self.layout.data, self.ledger
+        good_status_tags = 0
+        outside_bytes = 0
+        for start, end in self.layout.outside:
+            outside_bytes += end - start
+            for q in tag_pair_positions(data, start, end):
+                if q + STATUS_BYTE_INDEX < len(data) and data[q + STATUS_BYTE_INDEX] == STATUS_GOOD:
+                    good_status_tags += 1
+                if q not in self.real_tags:
+                    ledger.false_tags_outside_frames += 1
+        ledger.expected_malformed = ledger.bad_status + good_status_tags
+        ledger.expected_garbage_bytes = outside_bytes - good_status_tags  # a rejected frame's tag byte is the frame
+        return self.chunks, ledger
+
+
+def plan_gen1_stream(plan: Gen1StreamPlan, pad_slot_base: int = 0) -> tuple[list[bytes], Gen1Ledger]:
+    """The chunks a board writes (one per cycle; the board pauses after each) and what a correct host makes of them.
+
+    The leading garbage rides with the first cycle; the final fragment, if any, is the last chunk.
+    """
+    builder = _StreamBuilder(plan, pad_slot_base)
+    for cycle in range(plan.cycles):
+        builder.add_chunk(cycle, lead=plan.leading_garbage if cycle == 0 else 0)
+    if plan.truncate_final_frame:
+        builder.add_chunk(plan.cycles, final_fragment=True)
+    return builder.finish()
 
 
 class FakePaxiniGen1Board:
@@ -83,14 +292,6 @@ class FakePaxiniGen1Board:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
-    def forces_for(self, rng: np.random.Generator, cycle: int, slot: int) -> np.ndarray:
-        counts = np.empty((TAXELS_PER_PAD, FORCE_AXES), dtype=np.int64)
-        counts[:, :2] = rng.integers(-SHEAR_COUNT_LIMIT, SHEAR_COUNT_LIMIT + 1, size=(TAXELS_PER_PAD, 2))
-        counts[:, 2] = rng.integers(0, NORMAL_COUNT_LIMIT + 1, size=TAXELS_PER_PAD)
-        counts[ID_TAXEL_CYCLE, 2] = cycle % (NORMAL_COUNT_LIMIT + 1)
-        counts[ID_TAXEL_PAD, 2] = 10 + 10 * (self.pad_slot_base + slot)
-        return counts * 0.1
-
     def stream(self, plan: Gen1StreamPlan) -> None:
         try:
             self._stream(plan)
@@ -98,38 +299,15 @@ class FakePaxiniGen1Board:
             pass  # the driver went away; a real board would keep sending into the void
 
     def _stream(self, plan: Gen1StreamPlan) -> None:
-        rng = np.random.default_rng(plan.seed)
-        ledger = self.ledger
+        chunks, self.ledger = plan_gen1_stream(plan, self.pad_slot_base)
         period = 1.0 / plan.rate_hz
-        self.link.write(tag_free_bytes(rng, plan.leading_garbage))
-        ledger.expected_garbage_bytes += plan.leading_garbage
         next_time = time.monotonic()
-        for cycle in range(plan.cycles):
+        for chunk in chunks:
             if self._stop.is_set():
                 return
-            chunk = bytearray()
-            for slot, (segment, group) in enumerate(CYCLE_ORDER):
-                forces = self.forces_for(rng, cycle, slot)
-                frame = encode_gen1_frame(segment, group, forces)
-                if rng.random() < plan.truncate_probability:
-                    length = int(rng.integers(STATUS_OFFSET + 1, FRAME_LENGTH - plan.garbage_after_truncation_max))
-                    garbage = int(rng.integers(0, plan.garbage_after_truncation_max + 1))
-                    chunk += frame[:length] + tag_free_bytes(rng, garbage)
-                    ledger.truncated_midstream += 1
-                    ledger.expected_garbage_bytes += (length - 1) + garbage  # the tag byte counts as the frame
-                    ledger.frames.append(SentFrame(cycle, segment, group, forces, intact=False))
-                else:
-                    chunk += frame
-                    ledger.frames.append(SentFrame(cycle, segment, group, forces, intact=True))
-            self.link.write(bytes(chunk))
+            self.link.write(chunk)
             next_time += period
             time.sleep(max(0.0, next_time - time.monotonic()))
-        if plan.truncate_final_frame:
-            segment, group = CYCLE_ORDER[0]
-            forces = self.forces_for(rng, plan.cycles, 0)
-            self.link.write(encode_gen1_frame(segment, group, forces)[: FRAME_LENGTH // 2])
-            ledger.truncated_final += 1
-            ledger.frames.append(SentFrame(plan.cycles, segment, group, forces, intact=False))
         if plan.unplug_after:
             self.link.wait_drained()  # the bytes reached the host before the cable was pulled
             time.sleep(0.05)
