@@ -23,6 +23,16 @@ from retarget.rotations import matrix_to_rotvec as rotation_log
 from retarget.rotations import quat_wxyz_to_matrix as quaternion_to_rotation
 from retarget.rotations import rotvec_to_matrix as rotation_exp
 
+__all__ = [  # the rotation helpers are re-exported: callers and tests import them from here
+    "WristToArm",
+    "pose_to_vector",
+    "quaternion_to_rotation",
+    "rotation_exp",
+    "rotation_log",
+    "rotation_to_quaternion",
+    "vector_to_pose",
+]
+
 _EPS = 1e-12
 
 
