@@ -124,8 +124,8 @@ def rotation_to_6d(matrix) -> np.ndarray:
 
 
 def rotation_from_6d(r6) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two columns, third = their cross product. Parallel or zero
-    columns give NaN (no rotation), which callers test for."""
+    """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two columns, third = their cross product. Parallel (or zero)
+    columns leave NaN in the second and third columns (no rotation), which callers test for."""
     r6 = np.asarray(r6, dtype=np.float64)
     a, b = r6[..., 0:3], r6[..., 3:6]
     x = a / np.linalg.norm(a, axis=-1, keepdims=True)
