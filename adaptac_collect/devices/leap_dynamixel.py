@@ -12,9 +12,12 @@ limits and rate-limited by `max_joint_velocity_rad_s`. A watchdog holds the hand
 command has arrived for `SafetyConfig.command_timeout_s`.
 
 Errors: a corrupt or missing reply is retried `comm_retries` times; if it still fails the read raises
-`DeviceTimeout` (the bus may recover). If the port fails (unplugged) or a servo reports a hardware alert, torque
-is switched off where the bus still answers and `DeviceDisconnected` / `DeviceError` is raised. `close()` always
-switches torque off.
+`DeviceTimeout` (the bus may recover). If the port fails (unplugged), torque is switched off where the bus still
+answers and `DeviceDisconnected` is raised. A servo that latched a hardware error (overload, overheating, ...) sets
+the Alert bit in the error byte of every status packet; the state read looks at each servo's error byte (the
+sdk's GroupSyncRead drops it, so the driver sends the sync read and collects the replies itself), reads that
+servo's Hardware Error Status (register 70), switches torque off and raises `DeviceError` naming the motor and the
+error. `close()` always switches torque off.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -35,6 +39,7 @@ PROTOCOL_VERSION = 2.0
 
 ADDR_OPERATING_MODE = 11
 ADDR_TORQUE_ENABLE = 64
+ADDR_HARDWARE_ERROR_STATUS = 70
 ADDR_POSITION_D_GAIN = 80
 ADDR_POSITION_I_GAIN = 82
 ADDR_POSITION_P_GAIN = 84
@@ -55,6 +60,13 @@ RAD_PER_TICK = 2.0 * math.pi / TICKS_PER_TURN
 VELOCITY_RAD_S_PER_UNIT = 0.229 * 2.0 * math.pi / 60.0  # X-series: 0.229 rpm per unit
 CURRENT_A_PER_UNIT = 0.001  # XC330: 1 mA per unit
 HARDWARE_ALERT_BIT = 0x80  # status error byte bit 7: overload, overheating, voltage...
+HARDWARE_ERROR_NAMES = {  # Hardware Error Status (register 70) bits
+    0x01: "input voltage out of range",
+    0x04: "overheating",
+    0x08: "motor encoder failure",
+    0x10: "electrical shock",
+    0x20: "overload",
+}
 RETRY_PAUSE_S = 0.003  # lets a late reply arrive before the retry flushes the input
 
 
@@ -75,11 +87,28 @@ def ticks_from_motor_rad(motor_rad: np.ndarray) -> np.ndarray:
     return np.rint(np.asarray(motor_rad, dtype=np.float64) / RAD_PER_TICK).astype(np.int64)
 
 
+def describe_hardware_error(bits: int) -> str:
+    names = [name for bit, name in HARDWARE_ERROR_NAMES.items() if bits & bit]
+    unknown = bits & ~sum(HARDWARE_ERROR_NAMES)
+    if unknown:
+        names.append(f"unknown bits 0x{unknown:02X}")
+    return ", ".join(names) or "no bit set in Hardware Error Status"
+
+
+def _field(data: list[int], address: int, size: int) -> int:
+    """A signed little-endian register from a state-block reply (which starts at STATE_BLOCK_START)."""
+    offset = address - STATE_BLOCK_START
+    return int.from_bytes(bytes(data[offset : offset + size]), "little", signed=True)
+
+
 class LeapDynamixelHand(Hand):
     name = "leap_hand"
 
-    def __init__(self, config: LeapHandConfig, safety: SafetyConfig | None = None, hand_model=None):
+    def __init__(self, config: LeapHandConfig, safety: SafetyConfig | None = None, hand_model=None,
+                 limiter_clock: Callable[[], float] = time.monotonic):
+        """`limiter_clock` (seconds) times the rate limiter's steps; a test passes one it controls."""
         self.config = config
+        self._limiter_clock = limiter_clock
         self.safety = safety or SafetyConfig()
         if hand_model is None:
             from retarget.hand_model import LeapHandModel
@@ -152,7 +181,7 @@ class LeapDynamixelHand(Hand):
         # Hold where the hand is: the goal register still has whatever the last session left there.
         state = self.read_state(timeout_s=1.0)
         self._send_goal(self.model.clamp(state.position))
-        self._limiter.reset(self.model.clamp(state.position), time.monotonic())
+        self._limiter.reset(self.model.clamp(state.position), self._limiter_clock())
         for motor in self.config.motor_ids:
             self._write(motor, ADDR_TORQUE_ENABLE, 1, TORQUE_ON)
         self._torque_on = True
@@ -218,6 +247,8 @@ class LeapDynamixelHand(Hand):
                 except Exception as exc:
                     raise self._fail_disconnected(exc) from exc
                 if result == self._sdk.COMM_SUCCESS:
+                    if error & HARDWARE_ALERT_BIT:
+                        raise self._hardware_error({motor})
                     if error:
                         raise DeviceError(
                             f"LEAP hand: motor {motor} rejected register {address} = {value}: "
@@ -254,7 +285,7 @@ class LeapDynamixelHand(Hand):
             attempt = 0
             while True:
                 try:
-                    result = self._sync_read.txRxPacket()
+                    result, replies = self._sync_read_state()
                 except Exception as exc:
                     raise self._fail_disconnected(exc) from exc
                 host = clock.now_ns()
@@ -267,21 +298,53 @@ class LeapDynamixelHand(Hand):
                         f"({self._packet.getTxRxResult(result)}); check the bus wiring"
                     )
                 self._pause_before_retry()
+            alerting = {motor for motor, (_, error) in replies.items() if error & HARDWARE_ALERT_BIT}
+            if alerting:
+                raise self._hardware_error(alerting)
             motor_position = np.empty(len(self.config.motor_ids))
             velocity = np.empty_like(motor_position)
             current = np.empty_like(motor_position)
             for joint, motor in enumerate(self.config.motor_ids):
-                read = self._sync_read.getData
-                current[joint] = _signed(read(motor, ADDR_PRESENT_CURRENT, 2), 16) * CURRENT_A_PER_UNIT
-                velocity[joint] = _signed(read(motor, ADDR_PRESENT_VELOCITY, 4), 32) * VELOCITY_RAD_S_PER_UNIT
-                motor_position[joint] = _signed(read(motor, ADDR_PRESENT_POSITION, 4), 32) * RAD_PER_TICK
+                data, _ = replies[motor]
+                current[joint] = _field(data, ADDR_PRESENT_CURRENT, 2) * CURRENT_A_PER_UNIT
+                velocity[joint] = _field(data, ADDR_PRESENT_VELOCITY, 4) * VELOCITY_RAD_S_PER_UNIT
+                motor_position[joint] = _field(data, ADDR_PRESENT_POSITION, 4) * RAD_PER_TICK
         return HandState(self.model.joint_from_motor(motor_position), velocity, current, host, host)
+
+    def _sync_read_state(self) -> tuple[int, dict[int, tuple[list[int], int]]]:
+        """One sync read of the state block: (result, {motor: (data, status error byte)})."""
+        result = self._sync_read.txPacket()
+        replies: dict[int, tuple[list[int], int]] = {}
+        if result != self._sdk.COMM_SUCCESS:
+            return result, replies
+        for motor in self.config.motor_ids:
+            data, result, error = self._packet.readRx(self._port, motor, STATE_BLOCK_LENGTH)
+            if result != self._sdk.COMM_SUCCESS:
+                return result, replies
+            replies[motor] = (data, error)
+        return result, replies
+
+    def _hardware_error(self, motors: set[int]) -> DeviceError:
+        """Name each servo's latched hardware error, switch torque off, and build the error to raise."""
+        details = []
+        for motor in sorted(motors):
+            try:
+                bits, result, _ = self._packet.read1ByteTxRx(self._port, motor, ADDR_HARDWARE_ERROR_STATUS)
+            except Exception:  # noqa: BLE001 - the alert itself is the news; the detail is best effort
+                bits, result = 0, None
+            what = describe_hardware_error(bits) if result == self._sdk.COMM_SUCCESS else "status unreadable"
+            details.append(f"motor {motor}: {what}")
+        self._torque_off_quietly()
+        return DeviceError(
+            f"LEAP hand: hardware error ({'; '.join(details)}); torque is off. Remove the load or let the servo "
+            "cool, check the supply, then power-cycle the hand (only a reboot clears the error) and restart"
+        )
 
     def command(self, joint_positions: np.ndarray) -> np.ndarray:
         if self._port is None:
             raise DeviceDisconnected("LEAP hand is not started or was closed")
         q = require_finite(joint_positions, "LEAP hand joint target", (len(self.config.motor_ids),))
-        target = self._limiter.limit(self.model.clamp(q), time.monotonic())
+        target = self._limiter.limit(self.model.clamp(q), self._limiter_clock())
         self._send_goal(target)
         self._watchdog.kick()
         return target
@@ -294,5 +357,5 @@ class LeapDynamixelHand(Hand):
             state = self.read_state(timeout_s=1.0)
             hold = self.model.clamp(state.position)
             self._send_goal(hold)
-            self._limiter.reset(hold, time.monotonic())
+            self._limiter.reset(hold, self._limiter_clock())
             self.holds += 1

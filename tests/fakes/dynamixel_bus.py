@@ -2,9 +2,21 @@
 
 It decodes instruction packets (header FF FF FD 00, id, length, instruction, parameters, CRC-16 with byte stuffing),
 answers PING, READ, WRITE and SYNC READ with status packets, applies WRITE and SYNC WRITE to a register file per
-motor, and simulates motion: with torque on, the present position moves towards the goal at a bounded speed.
+motor, and simulates motion. The register facts are the X-series control table (TELEOP.md section 5 for the LEAP
+ones): operating mode 11, current limit 38, torque enable 64, hardware error status 70, position D/I/P gains
+80/82/84, goal current 102, goal position 116, present current/velocity/position 126/128/132.
+
+Motion: with torque on, a servo pulls towards its goal with a current of kP/128 mA per tick of position error,
+clipped to the Goal Current in current-based position mode (5) or to the Current Limit in position mode (3); any
+other mode, a zero kP or a zero current limit exerts no torque and the servo stays put. A servo with torque moves
+at a bounded speed and reports that current; a blocked finger (`hold_fingers_at`) does not move and reports the
+clipped current, the way a finger pressing on an object saturates at its current limit. kI and kD are stored and
+read back but do not shape the motion.
+
 EEPROM registers (address < 64) refuse writes while torque is on, as the real servos do. Faults can be injected:
-dropped replies (no status packet) and corrupted replies (a flipped CRC byte).
+dropped replies (no status packet), corrupted replies (a flipped CRC byte), and a hardware error
+(`inject_hardware_error`): the servo sets Hardware Error Status, switches its torque off and refuses to switch it on
+again, and every status packet it sends carries the Alert bit (0x80) of the error byte until it is rebooted.
 """
 
 from __future__ import annotations
@@ -26,14 +38,21 @@ INST_SYNC_WRITE = 0x83
 ERR_INSTRUCTION = 0x02
 ERR_CRC = 0x03
 ERR_ACCESS = 0x07
+ERR_ALERT = 0x80  # status error byte bit 7: look at Hardware Error Status
 
 CONTROL_TABLE_SIZE = 256
 ADDR_MODEL_NUMBER = 0
 ADDR_FIRMWARE = 6
 ADDR_ID = 7
 ADDR_OPERATING_MODE = 11
+ADDR_CURRENT_LIMIT = 38
 EEPROM_END = 64
 ADDR_TORQUE_ENABLE = 64
+ADDR_HARDWARE_ERROR_STATUS = 70
+ADDR_POSITION_D_GAIN = 80
+ADDR_POSITION_I_GAIN = 82
+ADDR_POSITION_P_GAIN = 84
+ADDR_GOAL_CURRENT = 102
 ADDR_GOAL_POSITION = 116
 ADDR_PRESENT_CURRENT = 126
 ADDR_PRESENT_VELOCITY = 128
@@ -44,7 +63,16 @@ TICKS_CENTER = 2048  # pi rad: the LEAP "flat" pose
 SPEED_TICKS_PER_S = 3000.0
 VELOCITY_UNIT_RPM = 0.229
 TICKS_PER_REV = 4096
-HOLDING_CURRENT_PER_TICK_ERROR = 2  # mA per tick of position error, a crude proportional load
+POSITION_MODE = 3
+CURRENT_BASED_POSITION_MODE = 5
+FACTORY_P_GAIN = 800
+FACTORY_CURRENT_LIMIT_MA = 1750
+KP_SCALE = 128  # kP / 128 mA of current per tick of position error
+HW_ERROR_INPUT_VOLTAGE = 0x01
+HW_ERROR_OVERHEATING = 0x04
+HW_ERROR_ENCODER = 0x08
+HW_ERROR_ELECTRICAL_SHOCK = 0x10
+HW_ERROR_OVERLOAD = 0x20
 
 
 def crc16(data: bytes) -> int:
@@ -105,9 +133,26 @@ class Motor:
         self.set(ADDR_MODEL_NUMBER, 2, XC330_M288_MODEL)
         self.set(ADDR_FIRMWARE, 1, FIRMWARE_VERSION)
         self.set(ADDR_ID, 1, self.motor_id)
-        self.set(ADDR_OPERATING_MODE, 1, 3)  # factory default: position control
+        self.set(ADDR_OPERATING_MODE, 1, POSITION_MODE)  # factory default: position control
+        self.set(ADDR_CURRENT_LIMIT, 2, FACTORY_CURRENT_LIMIT_MA)
+        self.set(ADDR_POSITION_P_GAIN, 2, FACTORY_P_GAIN)
+        self.set(ADDR_GOAL_CURRENT, 2, FACTORY_CURRENT_LIMIT_MA)
         self.set(ADDR_PRESENT_POSITION, 4, TICKS_CENTER)
         self.set(ADDR_GOAL_POSITION, 4, TICKS_CENTER)
+        self.blocked = False  # an obstacle holds the finger: it cannot move, whatever the current
+
+    @property
+    def alert(self) -> int:
+        """The Alert bit every status packet carries while a hardware error is latched."""
+        return ERR_ALERT if self.get(ADDR_HARDWARE_ERROR_STATUS, 1) else 0
+
+    def current_limit_ma(self) -> int:
+        mode = self.get(ADDR_OPERATING_MODE, 1)
+        if mode == CURRENT_BASED_POSITION_MODE:
+            return min(self.get(ADDR_GOAL_CURRENT, 2), self.get(ADDR_CURRENT_LIMIT, 2))
+        if mode == POSITION_MODE:
+            return self.get(ADDR_CURRENT_LIMIT, 2)
+        return 0  # current, velocity, PWM... modes: not modelled, no torque towards a goal position
 
     def get(self, address: int, size: int, signed: bool = False) -> int:
         return int.from_bytes(self.registers[address : address + size], "little", signed=signed)
@@ -119,16 +164,20 @@ class Motor:
         dt = max(0.0, now_s - self.last_update_s)
         self.last_update_s = now_s
         present = self.get(ADDR_PRESENT_POSITION, 4, signed=True)
+        velocity_units, current = 0, 0
         if self.get(ADDR_TORQUE_ENABLE, 1):
             goal = self.get(ADDR_GOAL_POSITION, 4, signed=True)
-            max_step = int(SPEED_TICKS_PER_S * dt) + 1
-            step = max(-max_step, min(max_step, goal - present))
-            present += step
-            ticks_per_s = step / dt if dt > 0 else 0.0
-            velocity_units = round(ticks_per_s / TICKS_PER_REV * 60.0 / VELOCITY_UNIT_RPM)
-            current = (goal - present) * HOLDING_CURRENT_PER_TICK_ERROR
-        else:
-            velocity_units, current = 0, 0
+            limit = self.current_limit_ma()
+            demand = self.get(ADDR_POSITION_P_GAIN, 2) * (goal - present) / KP_SCALE
+            current = int(round(max(-limit, min(limit, demand))))
+            if current != 0 and not self.blocked:
+                max_step = int(SPEED_TICKS_PER_S * dt) + 1
+                step = max(-max_step, min(max_step, goal - present))
+                present += step
+                ticks_per_s = step / dt if dt > 0 else 0.0
+                velocity_units = round(ticks_per_s / TICKS_PER_REV * 60.0 / VELOCITY_UNIT_RPM)
+                if present == goal:
+                    current = 0
         self.set(ADDR_PRESENT_POSITION, 4, present)
         self.set(ADDR_PRESENT_VELOCITY, 4, velocity_units)
         self.set(ADDR_PRESENT_CURRENT, 2, max(-32768, min(32767, current)))
@@ -136,11 +185,17 @@ class Motor:
     def write(self, address: int, data: bytes) -> int:
         """Returns the status error byte."""
         if address + len(data) > CONTROL_TABLE_SIZE:
-            return ERR_ACCESS
+            return ERR_ACCESS | self.alert
         if address < EEPROM_END and self.get(ADDR_TORQUE_ENABLE, 1):
-            return ERR_ACCESS  # EEPROM is locked while torque is on
+            return ERR_ACCESS | self.alert  # EEPROM is locked while torque is on
+        if self.alert and address <= ADDR_TORQUE_ENABLE < address + len(data) and data[ADDR_TORQUE_ENABLE - address]:
+            return ERR_ACCESS | self.alert  # a latched hardware error keeps the torque off until a reboot
         self.registers[address : address + len(data)] = data
-        return 0
+        return self.alert
+
+    def latch_hardware_error(self, bits: int) -> None:
+        self.set(ADDR_HARDWARE_ERROR_STATUS, 1, bits)
+        self.set(ADDR_TORQUE_ENABLE, 1, 0)  # shutdown: the servo lets go
 
 
 class FakeDynamixelBus:
@@ -174,6 +229,26 @@ class FakeDynamixelBus:
         with self._lock:
             self._drop = 0
             self._corrupt = 0
+
+    def inject_hardware_error(self, motor_id: int, bits: int = HW_ERROR_OVERLOAD) -> None:
+        """The servo latches a hardware error (e.g. overload): torque off, Alert bit on every reply from now on."""
+        with self._lock:
+            self.motors[motor_id].latch_hardware_error(bits)
+
+    def hold_fingers_at(self, ticks_by_motor: dict[int, int]) -> None:
+        """Someone holds these fingers at these positions: they stay there, pulling at their current limit."""
+        with self._lock:
+            now = time.monotonic()
+            for motor_id, ticks in ticks_by_motor.items():
+                motor = self.motors[motor_id]
+                motor.simulate(now)
+                motor.set(ADDR_PRESENT_POSITION, 4, ticks)
+                motor.blocked = True
+
+    def release_fingers(self) -> None:
+        with self._lock:
+            for motor in self.motors.values():
+                motor.blocked = False
 
     def register(self, motor_id: int, address: int, size: int, signed: bool = False) -> int:
         with self._lock:
@@ -236,15 +311,16 @@ class FakeDynamixelBus:
             self._send(
                 status_packet(
                     motor_id,
-                    0,
+                    motor.alert,
                     motor.get(ADDR_MODEL_NUMBER, 2).to_bytes(2, "little") + bytes([motor.get(ADDR_FIRMWARE, 1)]),
                 )
             )
         elif instruction == INST_READ and motor_id in self.motors:
             address, size = int.from_bytes(params[0:2], "little"), int.from_bytes(params[2:4], "little")
             with self._lock:
-                data = bytes(self.motors[motor_id].registers[address : address + size])
-            self._send(status_packet(motor_id, 0, data))
+                motor = self.motors[motor_id]
+                data = bytes(motor.registers[address : address + size])
+            self._send(status_packet(motor_id, motor.alert, data))
         elif instruction == INST_WRITE and motor_id in self.motors:
             address = int.from_bytes(params[0:2], "little")
             with self._lock:
@@ -262,7 +338,7 @@ class FakeDynamixelBus:
                     if dropped:
                         self._drop -= 1
                         continue
-                    packet = status_packet(target, 0, data)
+                    packet = status_packet(target, self.motors[target].alert, data)
                     if self._corrupt:
                         self._corrupt -= 1
                         packet = packet[:-1] + bytes([packet[-1] ^ 0x5A])
@@ -277,7 +353,7 @@ class FakeDynamixelBus:
                     if target in self.motors:
                         self.motors[target].write(address, entries[offset + 1 : offset + 1 + size])
         elif motor_id != BROADCAST_ID and motor_id in self.motors:
-            self._send(status_packet(motor_id, ERR_INSTRUCTION))
+            self._send(status_packet(motor_id, ERR_INSTRUCTION | self.motors[motor_id].alert))
 
     def close(self) -> None:
         self._stop.set()
