@@ -11,6 +11,7 @@ import pytest
 
 from adaptac_collect.contract import schema
 from adaptac_collect.contract.reader import Episode
+from mcap_chunks import complete_chunk_messages
 
 RERUN = Path(sys.executable).with_name("rerun")
 
@@ -72,7 +73,8 @@ def test_repair_cli_recovers_a_cut_file(sim_episode, tmp_path):
     stdout = run_cli("repair", str(cut)).stdout
     assert "repaired" in stdout and "the original is kept" in stdout
     with Episode(tmp_path / "cut.repaired.mcap") as episode:
-        assert episode.topics()["/tactile"].count > 0
+        # exactly the messages of the complete chunks before the cut, every topic
+        assert {t: i.count for t, i in episode.topics().items() if i.count} == complete_chunk_messages(cut)
 
 
 @pytest.mark.skipif(not RERUN.exists(), reason="the rerun CLI (rerun-sdk) is not installed in this environment")
@@ -100,4 +102,4 @@ def test_help_everywhere():
     assert "record" in run_cli("--help").stdout
     for command in ("record", "info", "repair"):
         assert "usage" in run_cli(command, "--help").stdout
-    assert schema.SCHEMA_VERSION
+    assert f"(schema v{schema.SCHEMA_VERSION})" in (Path(__file__).parents[1] / "README.md").read_text()  # documented

@@ -6,7 +6,7 @@ import uuid
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from adaptac_collect.contract import codec
@@ -160,6 +160,8 @@ def test_alignment_at_5hz_with_known_skews(tmp_path):
 
 
 @settings(max_examples=25, deadline=None)
+@example(times=[0, 400], rate=5.0, mode="nearest")  # a tie at 200 ms: the older message, skew +200 ms
+@example(times=[150, 1000], rate=5.0, mode="nearest")  # at 0 the nearest is newer: negative skew
 @given(times=st.lists(st.integers(0, 3_000), min_size=1, max_size=40, unique=True),
        rate=st.sampled_from([2.0, 5.0, 7.0, 30.0]), mode=st.sampled_from(["previous", "nearest"]))
 def test_alignment_matches_brute_force(tmp_path_factory, times, rate, mode):
@@ -173,7 +175,9 @@ def test_alignment_matches_brute_force(tmp_path_factory, times, rate, mode):
                 expected = stamps[stamps <= t].max()
             else:
                 expected = stamps[np.argmin(np.abs(stamps - t))]
-            assert abs(sample.skew_ns[schema.TOPIC_HAND_STATE]) == abs(t - expected)
+            # Signed: positive = the message is older than the sample time, negative = newer (nearest only).
+            assert sample.skew_ns[schema.TOPIC_HAND_STATE] == t - expected
+            assert sample.messages[schema.TOPIC_HAND_STATE].log_time_ns - T0 == expected
 
 
 def test_trim_restricts_every_read(tmp_path):
@@ -196,11 +200,36 @@ def _long_episode(path, seconds=4.0):
     return writer.close()
 
 
+def _chunk_messages(path, chunk_index) -> list[int]:
+    """The log times of the messages in one chunk of an intact file, read from its chunk index."""
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    with open(path, "rb") as f:
+        f.seek(chunk_index.chunk_start_offset)
+        record = next(iter(StreamReader(f, skip_magic=True, emit_chunks=True).records))
+    assert isinstance(record, Chunk)
+    return [m.log_time for m in breakup_chunk(record) if isinstance(m, Message)]
+
+
+def _chunk_indexes(path):
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary().chunk_indexes
+
+
 def test_truncated_file_error_names_file_and_fix(tmp_path):
     path = _long_episode(tmp_path / "full.mcap")
     data = path.read_bytes()
     truncated = tmp_path / "cut.mcap"
-    truncated.write_bytes(data[: len(data) * 2 // 3])
+    cut = len(data) * 2 // 3
+    truncated.write_bytes(data[:cut])
+    # What a repair must recover, from the intact file's chunk index: every message of every chunk that lies
+    # wholly before the cut, and nothing else.
+    complete = [c for c in _chunk_indexes(path) if c.chunk_start_offset + c.chunk_length <= cut]
+    expected_times = sorted(t for c in complete for t in _chunk_messages(path, c))
+    assert 0 < len(expected_times) < 400
     with pytest.raises(TruncatedEpisodeError) as excinfo:
         Episode(truncated)
     assert str(truncated) in str(excinfo.value) and "repair" in str(excinfo.value)
@@ -208,17 +237,17 @@ def test_truncated_file_error_names_file_and_fix(tmp_path):
     assert report.output == tmp_path / "cut.repaired.mcap"
     with Episode(report.output) as repaired:
         count = repaired.verify()
-        assert 0 < count < 400 and count == report.messages
+        assert count == report.messages == len(expected_times)
+        assert [m.log_time_ns for m in repaired.messages()] == expected_times
         assert repaired.info.task == "contract"
     assert truncated.exists()  # the original is never touched
 
 
 def test_corrupted_chunk_error_and_repair_skips_it(tmp_path):
     path = _long_episode(tmp_path / "full.mcap")
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        chunk = make_reader(f).get_summary().chunk_indexes[150]
+    chunk = _chunk_indexes(path)[150]
+    lost = _chunk_messages(path, chunk)  # exactly what the damaged chunk held
+    assert len(lost) >= 1
     data = bytearray(path.read_bytes())
     end = chunk.chunk_start_offset + chunk.chunk_length
     data[end - 40 : end - 8] = bytes(32)  # zero a stretch of one chunk's compressed records
@@ -228,11 +257,14 @@ def test_corrupted_chunk_error_and_repair_skips_it(tmp_path):
         with Episode(corrupt) as episode:
             episode.verify()
     assert str(corrupt) in str(excinfo.value)
-    assert isinstance(excinfo.value, (CorruptEpisodeError, TruncatedEpisodeError))
+    assert type(excinfo.value) is CorruptEpisodeError  # the footer is intact: corrupt, not truncated
+    assert "repair" in str(excinfo.value)
     report = repair(corrupt)
-    assert report.chunks_dropped >= 1 or report.problems
+    assert report.chunks_dropped == 1 and report.chunks_kept == 399
     with Episode(report.output) as repaired:
-        assert 300 < repaired.verify() < 400
+        assert repaired.verify() == report.messages == 400 - len(lost)
+        kept = [m.log_time_ns for m in repaired.messages()]
+    assert kept == [T0 + k * 10_000_000 for k in range(400) if T0 + k * 10_000_000 not in lost]
 
 
 def test_foreign_files_are_named(tmp_path):

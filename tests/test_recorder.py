@@ -22,6 +22,7 @@ from adaptac_collect.contract.writer import EpisodeExistsError
 from adaptac_collect.session.recorder import Recorder, RecorderConfig, RigDevices
 from adaptac_collect.contract.repair import repair
 from adaptac_collect.session.rigs import build_synthetic_rig, new_episode_info
+from mcap_chunks import complete_chunk_messages
 
 SMALL = synthetic.SyntheticRigConfig(width=160, height=120, pattern_frames=4)
 
@@ -38,18 +39,22 @@ def test_synthetic_recording_has_every_stream_at_its_rate(tmp_path):
     path = record_synthetic(tmp_path / "syn.mcap", 2.0)
     with Episode(path) as episode:
         topics = episode.topics()
-        for topic, rate in [("/camera/main/color", 30), ("/camera/main/depth", 30), ("/tactile", 100),
-                            ("/hand/state", 100), ("/arm/state", 100)]:
-            assert topics[topic].rate_hz == pytest.approx(rate, rel=0.05), topic
-            assert topics[topic].count >= rate * 1.7
-        summary = summarize(episode)
-        assert summary.total_dropped == 0
-        assert summary.complete
         stats = [s.message for s in episode.messages(schema.TOPIC_RECORDER_STATS)]
         assert len(stats) >= 2
         streams = {s.topic: s for s in stats[-1].streams}
-        assert streams["/tactile"].written == topics["/tactile"].count
-        assert streams["/tactile"].received == streams["/tactile"].written
+        for topic, rate in [("/camera/main/color", 30), ("/camera/main/depth", 30), ("/tactile", 100),
+                            ("/hand/state", 100), ("/arm/state", 100)]:
+            # The device's own stamps are its ticks: every tick it produced is in the file, one period apart
+            # (a lost sample would leave a gap of two periods), whatever the machine's load.
+            stamps = [s.publish_time_ns for s in episode.messages(topic, decode=False)]
+            assert len(stamps) == topics[topic].count >= 2, topic
+            assert set(np.diff(stamps).tolist()) == {int(1e9 / rate)}, topic
+            # Every sample the recorder received was written, and the stats count exactly what is in the file.
+            assert streams[topic].received == streams[topic].written == topics[topic].count, topic
+            assert streams[topic].dropped == 0 and streams[topic].device_dropped == 0, topic
+        summary = summarize(episode)
+        assert summary.total_dropped == 0
+        assert summary.complete
         assert "camera/main" in episode.calibration
         assert not path.with_name(path.name + ".recording").exists()
 
@@ -75,6 +80,53 @@ class _BurstyTactile(TactileSensor):
         pass
 
 
+class _ScriptedTactile(TactileSensor):
+    """A handful of samples, then unplugged: far too few to fill the writer queue, so every one is recorded."""
+
+    def __init__(self, frames: list[tuple[np.ndarray, np.ndarray]]):
+        self.frames = list(frames)
+
+    def read(self, timeout_s):
+        if not self.frames:
+            raise DeviceDisconnected("scripted tactile unplugged")
+        forces, valid = self.frames.pop(0)
+        t = time.time_ns()
+        return TactileFrame(forces, valid, t, t)
+
+    def close(self):
+        pass
+
+
+def test_a_nan_sample_is_kept_with_exactly_its_nan_pad_marked_invalid(tmp_path):
+    rng = np.random.default_rng(3)
+    frames = []
+    for k in range(10):
+        forces = rng.normal(0, 1, (8, 15, 3)).astype(np.float32)
+        valid = np.ones(8, bool)
+        if k == 4:
+            forces[2, 3, 0] = np.nan  # one taxel of pad 2 (middle tip) reads NaN
+        if k == 7:
+            valid[5] = False  # the device itself marks pad 5 invalid: kept as it is
+        frames.append((forces, valid))
+    device = _ScriptedTactile(frames)
+    info = new_episode_info("unit", "tester", build_synthetic_rig(SMALL))
+    path = Recorder(tmp_path / "nan.mcap", info, RigDevices(tactile=device)).run(30.0)  # ends on the disconnect
+    with Episode(path) as episode:
+        recorded = [s.message for s in episode.messages("/tactile")]
+        stats = list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message
+    tactile = next(s for s in stats.streams if s.topic == "/tactile")
+    assert len(recorded) == tactile.received == tactile.written == 10 and tactile.dropped == 0
+    assert tactile.nan_samples == 1
+    valid = [list(m.valid) for m in recorded]
+    all_valid = [True] * 8
+    assert valid[4] == [True, True, False, True, True, True, True, True]  # exactly the NaN pad
+    assert valid[7] == [True] * 5 + [False] + [True] * 2
+    assert [v for k, v in enumerate(valid) if k not in (4, 7)] == [all_valid] * 8
+    forces = np.asarray(recorded[4].forces).reshape(8, 15, 3)
+    assert np.isnan(forces[2, 3, 0]) and np.isnan(forces).sum() == 1  # kept as recorded
+    np.testing.assert_array_equal(forces[[0, 1, 3, 4, 5, 6, 7]], frames[4][0][[0, 1, 3, 4, 5, 6, 7]])
+
+
 def test_drops_are_counted_and_disconnect_is_reported(tmp_path):
     device = _BurstyTactile(20000)
     config = RecorderConfig(writer_queue_capacity=4)
@@ -91,9 +143,10 @@ def test_drops_are_counted_and_disconnect_is_reported(tmp_path):
         assert tactile.disconnected
         assert episode.end_record["disconnected"] == "/tactile"
         nan_samples = [s for s in episode.messages("/tactile") if np.isnan(s.message.forces).any()]
-        assert tactile.nan_samples == 1
-        for sample in nan_samples:  # kept as recorded, but the pad is marked invalid
-            assert list(sample.message.valid) == [True, False] + [True] * 6 or not sample.message.valid[1]
+        assert tactile.nan_samples == 1  # counted on receipt, even when the queue then drops the sample
+        assert len(nan_samples) <= 1  # it may have been dropped; if not, exactly pad 2 is invalid
+        for sample in nan_samples:
+            assert list(sample.message.valid) == [True, True, False] + [True] * 5
 
 
 def test_existing_episode_is_never_overwritten(tmp_path):
@@ -119,17 +172,26 @@ def test_replay_reproduces_the_recording(tmp_path):
     assert [f.host_time_ns for f in got] == [s.log_time_ns for s in recorded]
     rig.close()
 
-    # At recorded timing, re-recorded through the recorder: same counts, and wall time ~ episode time.
+    # At recorded timing, re-recorded through the recorder: every sample, each restamped onto now at its recorded
+    # offset (one constant shift for the whole episode), none lost by the replay or the recorder.
     rig = ReplayRig(source, ReplayConfig(realtime=True))
     info = new_episode_info("replayed", "tester", build_synthetic_rig(SMALL))
     devices = RigDevices(cameras=rig.cameras, tactile=rig.tactile, hand=rig.hand, arm=rig.arm)
-    start = time.monotonic()
-    copy = Recorder(tmp_path / "copy.mcap", info, devices).run(10.0)
-    assert 0.8 < time.monotonic() - start < 3.0
+    copy = Recorder(tmp_path / "copy.mcap", info, devices).run(60.0)  # ends when the replay does
+    assert sum(device.dropped for device in rig.devices()) == 0
     rig.close()
     with Episode(copy) as a, Episode(source) as b:
+        shifts = set()
+        for topic in ("/tactile", "/camera/main/color", "/camera/main/depth", "/hand/state", "/arm/state"):
+            copied = [(s.log_time_ns, s.publish_time_ns) for s in a.messages(topic, decode=False)]
+            original = [(s.log_time_ns, s.publish_time_ns) for s in b.messages(topic, decode=False)]
+            assert len(copied) == len(original) > 0, topic
+            shifts |= {c[0] - o[0] for c, o in zip(copied, original)}
+            shifts |= {c[1] - o[1] for c, o in zip(copied, original)}
+        assert len(shifts) == 1 and shifts.pop() > 0
+        streams = {s.topic: s for s in list(a.messages(schema.TOPIC_RECORDER_STATS))[-1].message.streams}
         for topic in ("/tactile", "/camera/main/color", "/hand/state", "/arm/state"):
-            assert a.topics()[topic].count == b.topics()[topic].count, topic
+            assert streams[topic].received == streams[topic].written == b.topics()[topic].count, topic
 
 
 def test_replay_timeout_then_end(tmp_path):
@@ -141,7 +203,7 @@ def test_replay_timeout_then_end(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigkill_then_repair_loses_at_most_one_second(tmp_path):
+def test_sigkill_then_repair_recovers_every_complete_chunk(tmp_path):
     out = tmp_path / "killed.mcap"
     command = [sys.executable, "-m", "adaptac_collect.cli", "record", "--rig", "synthetic", "--duration", "60",
                "--output", str(out), "--quiet", "--set", "synthetic.width=320", "--set", "synthetic.height=240"]
@@ -151,23 +213,34 @@ def test_sigkill_then_repair_loses_at_most_one_second(tmp_path):
     while time.monotonic() < deadline and not (recording.exists() and recording.stat().st_size > 2_000_000):
         assert process.poll() is None, process.communicate()[1].decode()
         time.sleep(0.1)
-    time.sleep(2.0)
-    killed_at_ns = time.time_ns()
+    # Wait until two /recorder/stats (one per second of recording) are in complete chunks on disk.
+    while time.monotonic() < deadline and complete_chunk_messages(recording).get(schema.TOPIC_RECORDER_STATS, 0) < 2:
+        assert process.poll() is None, process.communicate()[1].decode()
+        time.sleep(0.2)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     assert not out.exists() and recording.exists()
     with pytest.raises(TruncatedEpisodeError):
         Episode(recording)
+    on_disk = complete_chunk_messages(recording)
     report = repair(recording)
     assert report.output == out
     with Episode(out) as episode:
-        assert episode.verify() == report.messages
+        assert episode.verify() == report.messages == sum(on_disk.values())
         topics = episode.topics()
+        # Every message of every complete chunk on disk is recovered, exactly.
+        assert {t: info.count for t, info in topics.items() if info.count} == on_disk
+        # ... and the loss is bounded by what the recorder had not yet flushed: every message it had written
+        # before its last /recorder/stats on disk is in the repaired episode.
+        stats = list(episode.messages(schema.TOPIC_RECORDER_STATS))
+        assert stats, "no /recorder/stats survived: the writer never flushed a chunk"
+        for stream in stats[-1].message.streams:
+            if stream.written:
+                assert topics[stream.topic].count >= stream.written, stream.topic
         for topic in ("/camera/main/color", "/tactile", "/hand/state", "/arm/state"):
-            lost_s = (killed_at_ns - topics[topic].last_ns) / 1e9
-            assert lost_s <= 1.0, f"{topic} lost {lost_s:.2f} s"
-            assert topics[topic].count > 50
+            assert topics[topic].count > 0, topic
         assert episode.info.rig == "synthetic"
+        assert episode.end_record is None  # killed: no clean end
 
 
 def test_sigterm_finishes_the_file_cleanly(tmp_path):
@@ -183,10 +256,29 @@ def test_sigterm_finishes_the_file_cleanly(tmp_path):
     process.send_signal(signal.SIGTERM)
     stdout, stderr = process.communicate(timeout=60)
     assert process.returncode == 0, stderr
-    assert "drops total 0" in stdout
+    assert_clean_stop(out, stdout)
+
+
+def assert_clean_stop(out: Path, stdout: str) -> None:
+    """A clean stop drains every queue: each sample received is in the file or counted as dropped, the file holds
+    exactly what the last stats say was written, and the printed summary reports those drops."""
     with Episode(out) as episode:
         assert episode.end_record is not None
-        assert episode.verify() > 0
+        topics = episode.topics()
+        assert episode.verify() == sum(t.count for t in topics.values())
+        streams = list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message.streams
+        # /tf also carries the static camera poses the writer adds itself (not a device stream): count the TCP poses
+        in_file = {t: info.count for t, info in topics.items()}
+        in_file[schema.TOPIC_TF] = sum(any(t.child_frame_id == schema.FRAME_TCP for t in s.message.transforms)
+                                       for s in episode.messages(schema.TOPIC_TF))
+        for stream in streams:
+            assert stream.written == stream.received - stream.dropped, stream.topic
+            assert stream.written == in_file.get(stream.topic, 0), stream.topic
+        for topic in ("/camera/main/color", "/tactile", "/hand/state", "/arm/state"):
+            assert topics[topic].count > 0, topic
+        total = sum(s.dropped + s.device_dropped for s in streams)
+        assert episode.end_record["total_dropped"] == str(total)
+    assert f"drops total {total} " in stdout
 
 
 class _UnpluggedCamera(synthetic.SyntheticCamera):
@@ -237,18 +329,24 @@ def test_command_errors_are_recorded_and_the_control_loop_goes_on(tmp_path):
     from adaptac_collect.session.controllers import Command, Controller
 
     class Wave(Controller):
+        steps = 0
+
         def step(self, now_ns):
+            Wave.steps += 1
             return Command(np.array([0.5, 0, 0.3, 1, 0, 0, 0.0]), np.full(16, 0.1), "test")
 
     rig = build_synthetic_rig(SMALL)
     devices = RigDevices(hand=rig.devices.hand, arm=_FaultyArm(SMALL))
     path = Recorder(tmp_path / "faulty.mcap", new_episode_info("unit", "t", rig), devices, Wave()).run(0.5)
+    steps = Wave.steps
+    assert steps >= 2  # the control loop went on after the first failed arm command
     with Episode(path) as episode:
         topics = episode.topics()
         streams = {s.topic: s for s in list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message.streams}
-        assert topics["/hand/command"].count >= 10  # the hand kept being commanded
+        # Every step: the hand command applied and recorded, the arm command failed and counted, nothing lost.
+        assert topics["/hand/command"].count == streams["/hand/command"].written == steps
         assert "/arm/command" not in topics and "/action" not in topics  # nothing was applied to the arm
-        assert streams["/arm/command"].errors >= 10 and "E-stop" in streams["/arm/command"].last_error
+        assert streams["/arm/command"].errors == steps and "E-stop" in streams["/arm/command"].last_error
         assert "E-stop" in episode.end_record["errors"]
         summary = summarize(episode)
         assert "E-stop" in summary.errors["/arm/command"]

@@ -290,15 +290,36 @@ def test_any_input_gives_in_limit_output(hand, seed, mode):
 
 
 @pytest.mark.parametrize("mode", ["vector", "position"])
-def test_vector_and_position_modes_reduce_their_cost(hand, mode):
+def test_vector_and_position_modes_converge_to_the_optimum(hand, mode):
+    """Each frame's solution is the (local) optimum of that frame's objective, to within a small multiple of the
+    solver's ftol_abs (3e-6): an independent, tightly converged L-BFGS-B from the same warm start and from the solution
+    finds at most 1e-4 lower (measured: <= 5.8e-5; 20 SLSQP evaluations leave up to 8e-4, 5 leave 2e-2)."""
+    from scipy.optimize import minimize
+
     keypoints = shared_keypoints()
     retargeter = SeqRetargeter(RetargetConfig(mode=mode), hand)
     problem = retargeter.problem
+    bounds = list(zip(problem.lower, problem.upper))
+    decreases = []
     for frame in keypoints[:20]:
+        anchor = retargeter.last_raw_qpos  # warm start and regulariser anchor of this frame
         q = retargeter.retarget(frame)
+        solution = retargeter.last_raw_qpos
         refs, weights, _ = problem.references.step(frame)
-        start = problem.objective.cost(problem.initial_q, refs, weights, problem.initial_q)
-        assert retargeter.diagnostics.cost < start
+
+        def cost(x):
+            return float(problem.objective.cost(x, refs, weights, anchor))
+
+        def gradient(x):
+            return problem.objective.cost_and_gradient(x, refs, weights, anchor)[1]
+
+        assert retargeter.diagnostics.cost == pytest.approx(cost(solution), abs=1e-12)
+        optimum = min(minimize(cost, x0, jac=gradient, method="L-BFGS-B", bounds=bounds,
+                               options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 5000}).fun
+                      for x0 in (anchor, solution))
+        assert retargeter.diagnostics.cost - optimum <= 1e-4
+        decreases.append(cost(anchor) - optimum)
+    assert decreases[0] > 100 * 1e-4  # the first frame, from the initial pose, is far from its optimum
     assert np.all(q >= hand.lower) and np.all(q <= hand.upper)
 
 
