@@ -60,7 +60,10 @@ def _distinct_payload():
     return bytes(payload)
 
 
-@pytest.mark.parametrize("segment, raw_slot_of_layout", [("tip", TIP_RAW_SLOT_OF_LAYOUT), ("pulp", PULP_RAW_SLOT_OF_LAYOUT)])
+RAW_SLOT_TABLES = [("tip", TIP_RAW_SLOT_OF_LAYOUT), ("pulp", PULP_RAW_SLOT_OF_LAYOUT)]
+
+
+@pytest.mark.parametrize("segment, raw_slot_of_layout", RAW_SLOT_TABLES)
 def test_every_taxel_lands_where_the_reference_puts_it(segment, raw_slot_of_layout):
     forces = decode_gen1_payload(_distinct_payload(), segment)
     for layout, slot in enumerate(raw_slot_of_layout):
@@ -68,7 +71,7 @@ def test_every_taxel_lands_where_the_reference_puts_it(segment, raw_slot_of_layo
         np.testing.assert_allclose(forces[layout], expected, atol=1e-5, err_msg=f"{segment} layout taxel {layout}")
 
 
-@pytest.mark.parametrize("segment, raw_slot_of_layout", [("tip", TIP_RAW_SLOT_OF_LAYOUT), ("pulp", PULP_RAW_SLOT_OF_LAYOUT)])
+@pytest.mark.parametrize("segment, raw_slot_of_layout", RAW_SLOT_TABLES)
 def test_fake_encoder_follows_the_same_table(segment, raw_slot_of_layout):
     """The fake board is checked against the hand-made table too, so fake and driver cannot agree on a wrong order."""
     counts = np.zeros((15, 3), dtype=np.int64)
@@ -122,7 +125,8 @@ def test_parser_delivers_exactly_what_the_fake_board_ledger_says(false_tags_with
     false_tags = 0
     for seed in range(60):
         plan = Gen1StreamPlan(cycles=25, seed=seed, truncate_probability=0.15, bad_status_probability=0.05,
-                              false_tags_with_good_status=false_tags_with_good_status, truncate_final_frame=seed % 2 == 0)
+                              false_tags_with_good_status=false_tags_with_good_status,
+                              truncate_final_frame=seed % 2 == 0)
         chunks, ledger = plan_gen1_stream(plan)
         rng = np.random.default_rng(1000 + seed)
         parser = Gen1StreamParser()
