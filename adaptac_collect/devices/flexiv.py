@@ -13,13 +13,14 @@ until operational, optionally home (`PLAN-Home` in NRT_PLAN_EXECUTION) and zero 
 
 `command_tcp` only records the newest target (validated, unit quaternion, clamped into the workspace box). A
 streaming thread sends it at `command_rate_hz` (5..30 Hz), each step rate-limited host-side by
-`SafetyConfig.arm_max_*_speed` on top of the robot-side velocity/acceleration limits. The thread also watches for
+`SafetyConfig.arm_max_*_speed` (timed by `limiter_clock`) on top of the robot-side velocity/acceleration limits. The thread also watches for
 faults and the E-stop: while either is active nothing is sent and `command_tcp` raises `DeviceError`;
 `clear_fault()` recovers. A watchdog stops the arm (`Stop()`) when no command has arrived for
 `SafetyConfig.command_timeout_s`; the next command re-enters the streaming mode from the pose the arm is at.
 
 The tests drive this module against `tests/fakes/flexivrdk_fake.py`, a behavioural stand-in for the 1.x module
-(state machine, modes, busy plans, faults, E-stop, a TCP that moves under the velocity limit) installed as
+(state machine, modes, busy plans, faults, E-stop, a TCP that moves under the commanded velocity and acceleration
+limits) installed as
 `sys.modules['flexivrdk']`, because no wheel exists for the project's Python 3.11.
 """
 
@@ -63,10 +64,20 @@ def _import_flexivrdk():
 class FlexivArm(Arm):
     name = "flexiv_rizon4"
 
-    def __init__(self, config: FlexivConfig, safety: SafetyConfig | None = None, sleep: Callable = time.sleep):
+    def __init__(
+        self,
+        config: FlexivConfig,
+        safety: SafetyConfig | None = None,
+        sleep: Callable = time.sleep,
+        limiter_clock: Callable[[], float] = time.monotonic,
+    ):
+        """`limiter_clock` (seconds) times the host-side rate limiter's steps: the time between two streamed targets
+        is what bounds their distance. Tests pass a deterministic clock to get exact steps; pacing, the watchdog and
+        the state stamps always use the real clocks."""
         self.config = config
         self.safety = safety or SafetyConfig()
         self._sleep = sleep
+        self._limiter_clock = limiter_clock
         self._rdk = None
         self._robot = None
         self._lock = threading.RLock()
@@ -143,7 +154,7 @@ class FlexivArm(Arm):
             self._robot.SwitchMode(self._rdk.Mode.NRT_CARTESIAN_MOTION_FORCE)
             self._robot.SetForceControlAxis(PURE_MOTION_AXES)
             current = np.asarray(self._robot.states().tcp_pose, dtype=np.float64)
-            self._limiter.reset(current, time.monotonic())
+            self._limiter.reset(current, self._limiter_clock())
             self._target = None
             self._streaming = True
 
@@ -188,7 +199,7 @@ class FlexivArm(Arm):
                         self._problem = problem
                         self._streaming = False
                     elif self._streaming and self._target is not None:
-                        pose = self._limiter.limit(self._target, time.monotonic())
+                        pose = self._limiter.limit(self._target, self._limiter_clock())
                         self._robot.SendCartesianMotionForce(
                             pose.tolist(),
                             ZERO_WRENCH,

@@ -3,7 +3,11 @@
 This is a small robot simulator, not a mock that returns what a test wants: `Robot` keeps the controller's state
 machine (connected -> enabled -> operational; modes and which calls each mode allows; faults that block motion
 until cleared; the E-stop), runs plans and primitives for a while (`busy()`), and moves the simulated TCP towards
-the streamed Cartesian target no faster than the velocity limit passed with each command. Calls that the real
+the streamed Cartesian target under the limits passed with each `SendCartesianMotionForce`: position and orientation
+each accelerate at most at `max_linear_acc` / `max_angular_acc` up to `max_linear_vel` / `max_angular_vel`, and brake
+in time to stop on the target (integrated in MOTION_SUBSTEP_S steps; `Stop()` halts at once, without the real
+controller's braking ramp). The peak speeds and accelerations it reached are kept for tests
+(`peak_linear_speed`, ...), as is the TCP's path while streaming (`tcp_trace`). Calls that the real
 RDK rejects raise the same exception types (RuntimeError for wrong mode / not operational, ValueError for bad
 input). Everything a test needs to inspect is in the `FakeRobotWorld` (command log, stops, mode history).
 
@@ -50,6 +54,63 @@ class OperationalStatus(enum.Enum):
 HOME_TCP_POSE = (0.55, 0.0, 0.35, 0.0, 0.0, 1.0, 0.0)
 HOME_Q = (0.0, -0.698, 0.0, 1.571, 0.0, 0.698, 0.0)
 DOF = 7
+MOTION_SUBSTEP_S = 0.002  # integration step of the simulated Cartesian motion
+ARRIVAL_TOLERANCE = 1e-12  # m or rad: closer than this is "on the target"
+RDK_DEFAULT_LIMITS = {"max_linear_vel": 0.5, "max_angular_vel": 1.0, "max_linear_acc": 2.0, "max_angular_acc": 5.0}
+
+
+# -- quaternions (w, x, y, z) -------------------------------------------------------------------------------------------
+def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+def quaternion_conjugate(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def rotation_vector(q: np.ndarray) -> np.ndarray:
+    """Axis * angle (rad, <= pi) of a unit quaternion, along the shorter way round."""
+    if q[0] < 0:
+        q = -q
+    sine = float(np.linalg.norm(q[1:]))
+    if sine < 1e-15:
+        return 2.0 * q[1:]
+    return q[1:] / sine * (2.0 * math.atan2(sine, q[0]))
+
+
+def quaternion_from_rotation_vector(r: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-15:
+        return np.array([1.0, *(0.5 * r)])
+    return np.array([math.cos(angle / 2), *(r / angle * math.sin(angle / 2))])
+
+
+def accelerate_towards(error: np.ndarray, velocity: np.ndarray, max_speed: float, max_acc: float, dt: float):
+    """One step of bang-bang motion with a speed cap and braking: returns (new velocity, displacement)."""
+    distance = float(np.linalg.norm(error))
+    speed = float(np.linalg.norm(velocity))
+    if distance <= max(speed * dt, ARRIVAL_TOLERANCE) and speed <= max_acc * dt:
+        return np.zeros(3), error.copy()  # stops on the target within this step
+    # The fastest speed from which braking by max_acc * dt a step still stops within `distance`
+    # (v = n * max_acc * dt covers max_acc * dt**2 * n * (n + 1) / 2 while braking), so it never overshoots.
+    braking_steps = (math.sqrt(1.0 + 8.0 * distance / (max_acc * dt * dt)) - 1.0) / 2.0
+    wanted_speed = min(max_speed, braking_steps * max_acc * dt)
+    wanted = error / distance * wanted_speed if distance > 0 else np.zeros(3)
+    change = wanted - velocity
+    size = float(np.linalg.norm(change))
+    if size > max_acc * dt:
+        change *= max_acc * dt / size
+    velocity = velocity + change
+    return velocity, velocity * dt
 
 
 @dataclass
@@ -92,7 +153,9 @@ class FakeRobotWorld:
     ft_zeroed: bool = False
     force_axes: list | None = None
     target: np.ndarray | None = None
-    target_limits: tuple[float, float] = (0.5, 1.0)
+    motion_limits: dict = field(default_factory=lambda: dict(RDK_DEFAULT_LIMITS))  # of the newest command
+    linear_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s, base frame
+    angular_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s, base frame
     last_step_s: float = field(default_factory=time.monotonic)
     pending_home: bool = False
     # what tests inspect
@@ -100,6 +163,11 @@ class FakeRobotWorld:
     commands: list = field(default_factory=list)  # (monotonic time, pose (7,), kwargs)
     modes: list = field(default_factory=list)
     stops: int = 0
+    tcp_trace: list = field(default_factory=list)  # (monotonic time, pose (7,)) after each simulated stretch of motion
+    peak_linear_speed: float = 0.0
+    peak_angular_speed: float = 0.0
+    peak_linear_acc: float = 0.0
+    peak_angular_acc: float = 0.0
     lock: threading.RLock = field(default_factory=threading.RLock)
 
     _registry = {}
@@ -132,6 +200,15 @@ class FakeRobotWorld:
         with self.lock:
             self.connected = False
 
+    def place_tcp(self, pose) -> None:
+        """Put the TCP somewhere else while the arm is not streaming (an operator moved it in hand-guiding)."""
+        with self.lock:
+            if self.target is not None:
+                raise RuntimeError("place_tcp: the arm is following a streamed target; stop it first")
+            self.tcp_pose = np.array(pose, dtype=np.float64)
+            self.linear_velocity[:] = 0.0
+            self.angular_velocity[:] = 0.0
+
     # -- simulation ----------------------------------------------------------------------------------------------------
     def operational(self, now: float) -> bool:
         return (
@@ -150,15 +227,38 @@ class FakeRobotWorld:
             self.q = np.array(HOME_Q)
             self.pending_home = False
         if self.target is None or not self.operational(now) or self.mode != Mode.NRT_CARTESIAN_MOTION_FORCE:
+            self.linear_velocity[:] = 0.0
+            self.angular_velocity[:] = 0.0
             return
-        linear, _ = self.target_limits
-        delta = self.target[:3] - self.tcp_pose[:3]
-        distance = float(np.linalg.norm(delta))
-        max_distance = linear * dt
-        if distance > max_distance:
-            delta = delta * (max_distance / distance)
-        self.tcp_pose[:3] += delta
-        self.tcp_pose[3:] = self.target[3:]  # orientation tracking is not what the tests measure
+        substeps = math.ceil(dt / MOTION_SUBSTEP_S) if dt > 0 else 0
+        for _ in range(substeps):
+            self._move(dt / substeps)
+        self.tcp_trace.append((now, self.tcp_pose.copy()))
+
+    def _move(self, dt: float) -> None:
+        limits, target = self.motion_limits, self.target
+        velocity, displacement = accelerate_towards(
+            target[:3] - self.tcp_pose[:3], self.linear_velocity, limits["max_linear_vel"], limits["max_linear_acc"], dt
+        )
+        self.peak_linear_acc = max(self.peak_linear_acc, float(np.linalg.norm(velocity - self.linear_velocity)) / dt)
+        self.peak_linear_speed = max(self.peak_linear_speed, float(np.linalg.norm(displacement)) / dt)
+        self.linear_velocity = velocity
+        self.tcp_pose[:3] += displacement
+        if not velocity.any():
+            self.tcp_pose[:3] = target[:3]
+        orientation = self.tcp_pose[3:]
+        error = rotation_vector(quaternion_multiply(target[3:], quaternion_conjugate(orientation)))
+        spin, turn = accelerate_towards(
+            error, self.angular_velocity, limits["max_angular_vel"], limits["max_angular_acc"], dt
+        )
+        self.peak_angular_acc = max(self.peak_angular_acc, float(np.linalg.norm(spin - self.angular_velocity)) / dt)
+        self.peak_angular_speed = max(self.peak_angular_speed, float(np.linalg.norm(turn)) / dt)
+        self.angular_velocity = spin
+        if spin.any():
+            turned = quaternion_multiply(quaternion_from_rotation_vector(turn), orientation)
+            self.tcp_pose[3:] = turned / np.linalg.norm(turned)
+        else:
+            self.tcp_pose[3:] = target[3:]
 
     def log(self, name: str) -> None:
         self.calls.append((name, time.monotonic()))
@@ -340,7 +440,12 @@ class Robot:
             self._require_operational(world)
             world.step(time.monotonic())
             world.target = np.array(pose)
-            world.target_limits = (float(max_linear_vel), float(max_angular_vel))
+            world.motion_limits = {
+                "max_linear_vel": float(max_linear_vel),
+                "max_angular_vel": float(max_angular_vel),
+                "max_linear_acc": float(max_linear_acc),
+                "max_angular_acc": float(max_angular_acc),
+            }
             world.commands.append(
                 (
                     time.monotonic(),
