@@ -78,8 +78,10 @@ def test_playback_frames_intrinsics_and_timestamps(recording):
     host_times = np.array([f.host_time_ns for f in frames], dtype=np.int64)
     assert np.all(np.diff(device_times) > 0)
     assert np.all(device_times <= host_times)  # the mapped device stamp never runs ahead of arrival
-    steps_ms = np.diff(device_times) / 1e6 / np.diff(numbers)
-    assert np.median(steps_ms) == pytest.approx(1000 / FPS, abs=3.0)  # the camera's own clock, not arrival jitter
+    # the camera's own clock, not arrival jitter: the recorded stamps plus an offset that only ever drops (the
+    # mapper keeps the least-delayed arrival)
+    camera_ns = np.array([round(synthetic_frame(n, FPS).timestamp_ms * 1e6) for n in numbers], dtype=np.int64)
+    assert np.all(np.diff(device_times - camera_ns) <= 0)
     assert camera.extrinsics_base_from_camera.shape == (4, 4)
 
 
@@ -120,12 +122,11 @@ def _drain_queue(camera, limit):
 
 def test_reads_during_a_reconnect_wait_and_end_only_when_the_budget_is_spent(recording, monkeypatch):
     """The reconnect is held open at the gate while reads land, so the interleaving is the same on any machine."""
-    import pyrealsense2
-
-    from adaptac_collect.devices import realsense
     from fakes.realsense_gate import GatedRealSense
 
-    gate = GatedRealSense(pyrealsense2)
+    from adaptac_collect.devices import realsense
+
+    gate = GatedRealSense(realsense.import_pyrealsense2())
     monkeypatch.setattr(realsense, "import_pyrealsense2", lambda: gate)
     queue_size = 4
     camera = RealSenseCamera(

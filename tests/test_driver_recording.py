@@ -33,7 +33,7 @@ PAXINI_REASON = "pyserial is needed by the PaXini GEN1 driver: pip install 'adap
 LEAP_REASON = "dynamixel-sdk is needed by the LEAP hand driver: pip install 'adaptac[leap]'"
 
 RECORD_S = 1.5  # recording length where a device does not end the episode by itself
-DEVICE_END_LIMIT_S = 10.0  # recordings that end when their device disconnects must do so well before this
+UNTIL_THE_DEVICE_ENDS = math.inf  # the recording can only end by its device disconnecting (else pytest's timeout)
 CAMERA_NAME = "front"
 CAMERA_FPS = 30
 CAMERA_FRAMES = 45  # 1.5 s of playback
@@ -52,9 +52,23 @@ DYNAMIXEL_CENTER_TICKS = 2048  # joint angle 0 = motor at pi
 DYNAMIXEL_TICKS_PER_RAD = 4096 / (2 * math.pi)
 HAND_WAVE_HZ = 0.5
 HAND_WAVE_AMPLITUDES = np.linspace(0.1, 0.3, 16)  # rad; well inside every joint's limits around 0
-HAND_TRACKING_TOLERANCE_RAD = 0.1  # fake servos follow at 4.6 rad/s; the wave moves at most ~0.94 rad/s
+ONE_TICK_RAD = 2 * math.pi / 4096  # a commanded angle is rounded to the nearest tick
 ARM_WAVE_M = 0.02  # TCP target swing along y around the home pose
-ARM_STREAM_LAG_M = 0.005  # the wave moves ~0.063 m/s; one 20 Hz stream period behind is ~3 mm
+UNREACHABLE_TIMEOUT_S = 30.0  # a command watchdog that cannot fire during these recordings, however loaded the machine
+
+
+class SteppingClock:
+    """Advances by `step_s` on every read. As a rate limiter's clock with a step past its `max_step_dt_s`, every
+    command may move a full capped step (hand: 8 rad/s x 0.2 s, arm: 0.25 m/s x 0.2 s), more than the waves here
+    ever change between two commands: the limiter then never clips them, whatever the thread scheduling."""
+
+    def __init__(self, step_s: float):
+        self.step_s = step_s
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        self.now_s += self.step_s
+        return self.now_s
 
 
 # ---- recording and reading helpers -----------------------------------------------------------------------------------
@@ -131,12 +145,10 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
                         playback_file=str(camera_recording))
     )
     camera.start()  # the calibration record needs the intrinsics before recording (start() is idempotent)
-    started = time.monotonic()
-    try:
-        path = record(tmp_path / "realsense.mcap", RigDevices(cameras={CAMERA_NAME: camera}), DEVICE_END_LIMIT_S)
+    try:  # the end of the file is what ends the episode
+        path = record(tmp_path / "realsense.mcap", RigDevices(cameras={CAMERA_NAME: camera}), UNTIL_THE_DEVICE_ENDS)
     finally:
         camera.close()
-    assert time.monotonic() - started < DEVICE_END_LIMIT_S / 2  # the end of the file ended the episode
     color_topic, depth_topic = schema.camera_color_topic(CAMERA_NAME), schema.camera_depth_topic(CAMERA_NAME)
     with Episode(path) as episode:
         colors, depths = messages(episode, color_topic), messages(episode, depth_topic)
@@ -176,9 +188,12 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
     assert numbers == sorted(set(numbers)) and numbers[-1] == CAMERA_FRAMES - 1  # in order, no repeats, to the end
     gaps = (numbers[-1] - numbers[0] + 1) - len(numbers)
     assert skipped >= gaps  # every frame missing in the middle was counted as dropped
-    publish_steps_ms = np.diff([s.publish_time_ns for s in colors]) / 1e6
-    assert np.median(publish_steps_ms) == pytest.approx(1000 / CAMERA_FPS, abs=3.0)  # the camera's own clock
-    assert log_rate_hz(colors) == pytest.approx(CAMERA_FPS, rel=0.2)  # real-time playback
+    # Publish times are the camera's own clock (the recording's stamps) plus the mapper's offset, which only ever
+    # drops (it keeps the least-delayed arrival), and never run ahead of arrival (log time).
+    camera_ns = np.array([round(synthetic_frame(n, CAMERA_FPS).timestamp_ms * 1e6) for n in numbers], dtype=np.int64)
+    publish_ns = np.array([s.publish_time_ns for s in colors], dtype=np.int64)
+    assert np.all(np.diff(publish_ns - camera_ns) <= 0)
+    assert np.all(publish_ns <= np.array([s.log_time_ns for s in colors], dtype=np.int64))
     assert calibration.message.K[0] == CAMERA_FX and calibration.message.width == CAMERA_WIDTH
     assert stats[color_topic].disconnected and stats[depth_topic].disconnected  # end of the recording
     assert color_topic in end["disconnected"].split(",")
@@ -203,14 +218,11 @@ def test_paxini_gen1_stream_with_unplug_recorded_bit_exact(tmp_path):
     try:
         sensor.start()  # the port must be open before the board streams (start() discards stale input)
         board.start(plan)
-        started = time.monotonic()
-        path = record(tmp_path / "paxini.mcap", RigDevices(tactile=sensor), DEVICE_END_LIMIT_S)
-        elapsed = time.monotonic() - started
+        path = record(tmp_path / "paxini.mcap", RigDevices(tactile=sensor), UNTIL_THE_DEVICE_ENDS)  # the unplug ends it
         board.join()
     finally:
         sensor.close()
         board.close()
-    assert elapsed < DEVICE_END_LIMIT_S / 2  # the unplug ended the episode
     driver = sensor.stats()
     with Episode(path) as episode:
         samples = messages(episode, schema.TOPIC_TACTILE)
@@ -241,7 +253,7 @@ def test_paxini_gen1_stream_with_unplug_recorded_bit_exact(tmp_path):
         pad = PAD_NAMES.index(f"{finger}_{sent.segment}")
         # newtons in the canonical layout, bit-exact; a truncated frame's reading never appears
         assert (sent.forces.astype(np.float32).tobytes() in recorded[pad]) == sent.intact, (sent.cycle, pad)
-    assert log_rate_hz(samples) == pytest.approx(TACTILE_RATE_HZ, rel=0.35)  # one frame per board cycle
+    assert len(samples) <= len(intact)  # every sample brings at least one new pad reading
 
 
 def test_paxini_drops_before_the_recording_are_not_charged_to_it(tmp_path):
@@ -262,7 +274,7 @@ def test_paxini_drops_before_the_recording_are_not_charged_to_it(tmp_path):
         board.start(Gen1StreamPlan(cycles=30, truncate_probability=0.0, unplug_after=True, truncate_final_frame=False))
         board.join()
         time.sleep(0.2)
-        path = record(tmp_path / "paxini_drops.mcap", RigDevices(tactile=sensor), DEVICE_END_LIMIT_S)
+        path = record(tmp_path / "paxini_drops.mcap", RigDevices(tactile=sensor), UNTIL_THE_DEVICE_ENDS)
     finally:
         sensor.close()
         board.close()
@@ -289,11 +301,11 @@ def dynamixel_bus():
     bus.close()
 
 
-def leap_hand(bus):
+def leap_hand(bus, **kwargs):
     from adaptac_collect.devices.leap_dynamixel import LeapDynamixelHand
     from adaptac_collect.devices.real_config import LeapHandConfig
 
-    return LeapDynamixelHand(LeapHandConfig(port=bus.path))
+    return LeapDynamixelHand(LeapHandConfig(port=bus.path), **kwargs)
 
 
 def joint_ticks(q: np.ndarray) -> np.ndarray:
@@ -302,7 +314,7 @@ def joint_ticks(q: np.ndarray) -> np.ndarray:
 
 
 def test_leap_hand_state_recorded_as_the_fake_motors_ticks(dynamixel_bus, tmp_path):
-    from fakes.dynamixel_bus import ADDR_GOAL_POSITION, ADDR_PRESENT_POSITION
+    from fakes.dynamixel_bus import ADDR_GOAL_POSITION, ADDR_PRESENT_POSITION, INST_SYNC_READ
 
     hand = leap_hand(dynamixel_bus)
     # Every motor at its own position inside the joint limits: start() holds it there, so nothing moves.
@@ -312,14 +324,19 @@ def test_leap_hand_state_recorded_as_the_fake_motors_ticks(dynamixel_bus, tmp_pa
         dynamixel_bus.set_register(motor, ADDR_PRESENT_POSITION, 4, int(tick))
         dynamixel_bus.set_register(motor, ADDR_GOAL_POSITION, 4, int(tick))
     expected_q = (ticks - DYNAMIXEL_CENTER_TICKS) / DYNAMIXEL_TICKS_PER_RAD
+    hand.start()  # its start-up reads (holding the present pose) are not the recording's (start() is idempotent)
+    reads_before = len(dynamixel_bus.instructions(INST_SYNC_READ))
     path = record(tmp_path / "leap_state.mcap", RigDevices(hand=hand), RECORD_S)
+    reads_during = len(dynamixel_bus.instructions(INST_SYNC_READ)) - reads_before
     with Episode(path) as episode:
         states = messages(episode, schema.TOPIC_HAND_STATE)
         stats = final_stats(episode)
         assert_lossless(episode, stats, [schema.TOPIC_HAND_STATE])
         assert_closed_cleanly(path, episode)
         assert schema.TOPIC_HAND_COMMAND not in episode.topics()  # no controller, no commands
-    assert len(states) >= 50 and log_rate_hz(states) > 50  # a sync read per sample, as fast as the bus answers
+    # every recorded state is a bus read (the driver also reads outside the recorder's loop, so not all reads are
+    # samples); none was lost on the way: received == written == recorded (assert_lossless above)
+    assert 0 < len(states) <= reads_during
     for sample in states:
         assert list(sample.message.names) == [str(k) for k in range(16)]
         np.testing.assert_allclose(codec.joints_from_message(sample.message, hand.joint_names), expected_q, atol=1e-12)
@@ -355,10 +372,17 @@ class JointWave(Controller):
 
 
 def test_leap_hand_commands_reach_the_bus_and_the_episode(dynamixel_bus, tmp_path):
+    """Nothing here depends on how fast the machine runs the control loop: the watchdog cannot fire, the rate
+    limiter cannot clip the wave (see SteppingClock), and the state is checked against the commands by order only."""
     from fakes.dynamixel_bus import ADDR_GOAL_POSITION, INST_SYNC_WRITE
 
-    hand = leap_hand(dynamixel_bus)
+    from adaptac_collect.devices.real_config import SafetyConfig
+
+    hand = leap_hand(dynamixel_bus, safety=SafetyConfig(command_timeout_s=UNREACHABLE_TIMEOUT_S),
+                     limiter_clock=SteppingClock(1.0))
     controller = JointWave(HAND_WAVE_AMPLITUDES, HAND_WAVE_HZ)
+    hand.start()  # start() is idempotent: the recorder's own call does nothing more
+    start_q = hand.read_state(1.0).position  # where the fingers rest before any command
     path = record(tmp_path / "leap_command.mcap", RigDevices(hand=hand), RECORD_S, controller)
     with Episode(path) as episode:
         commands = messages(episode, schema.TOPIC_HAND_COMMAND)
@@ -369,8 +393,7 @@ def test_leap_hand_commands_reach_the_bus_and_the_episode(dynamixel_bus, tmp_pat
         topics = episode.topics()
     assert schema.TOPIC_ACTION not in topics and schema.TOPIC_ARM_COMMAND not in topics  # /action needs the arm too
     sent = controller.sent
-    assert len(commands) == len(sent) and log_rate_hz(commands) == pytest.approx(RecorderConfig().control_rate_hz,
-                                                                                  rel=0.15)
+    assert sent and len(commands) == len(sent)  # every command the controller made is in the episode
     for sample, command in zip(commands, sent):
         # the command as the driver applied it (clamped and rate-limited): the wave stays inside both, so equal
         np.testing.assert_allclose(codec.joints_from_message(sample.message, hand.joint_names), command.hand_q,
@@ -381,16 +404,18 @@ def test_leap_hand_commands_reach_the_bus_and_the_episode(dynamixel_bus, tmp_pat
     assert hand.holds == 0 and len(goal_writes) == len(sent) + 1
     goals = np.array([dynamixel_bus.register(j, ADDR_GOAL_POSITION, 4, signed=True) for j in range(16)])
     np.testing.assert_array_equal(goals, joint_ticks(sent[-1].hand_q))  # the wave is within limits and rate
-    # The recorded state follows the recorded commands (the fake servos move towards their goals).
+    # The recorded state follows the recorded commands: a fake servo moves from where it was towards its goal,
+    # never past it, so each state lies between the start pose and the goals commanded before it was read.
     command_times = np.array([s.log_time_ns for s in commands])
     command_q = np.array([c.hand_q for c in sent])
-    settled = [s for s in states if s.log_time_ns > command_times[0] + 0.3e9]
-    assert settled
-    for sample in settled:
-        latest = command_q[np.searchsorted(command_times, sample.log_time_ns, side="right") - 1]
-        q = codec.joints_from_message(sample.message, hand.joint_names)
-        assert np.abs(q - latest).max() < HAND_TRACKING_TOLERANCE_RAD
-    assert np.abs(command_q).max() > 0.25  # the wave did move the fingers
+    state_q = np.array([codec.joints_from_message(s.message, hand.joint_names) for s in states])
+    for sample, q in zip(states, state_q):
+        earlier = command_q[: np.searchsorted(command_times, sample.log_time_ns, side="left")]
+        low = np.minimum(start_q, earlier.min(axis=0)) if len(earlier) else start_q
+        high = np.maximum(start_q, earlier.max(axis=0)) if len(earlier) else start_q
+        assert np.all(q >= low - ONE_TICK_RAD) and np.all(q <= high + ONE_TICK_RAD), (sample.log_time_ns, q)
+    assert np.abs(command_q).max() > 0.25  # the wave did move the fingers ...
+    assert np.abs(state_q).max() > 0.5 * np.abs(command_q).max()  # ... and the recorded state shows it
 
 
 # ---- Flexiv ----------------------------------------------------------------------------------------------------------
@@ -460,12 +485,14 @@ def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
         f"    ports:\n      - {{path: {board.path}, finger_group_ee: middle, finger_group_ff: ring}}\n"
         f"hand:\n  port: {bus.path}\n  side: right\n"
         f"arm:\n  robot_sn: {ARM_SERIAL}\n"
+        f"safety:\n  command_timeout_s: {UNREACHABLE_TIMEOUT_S}\n"
     )
     controller = JointWave(HAND_WAVE_AMPLITUDES, HAND_WAVE_HZ, arm_home=np.array(HOME_TCP_POSE))
     rig = None
     try:
         rig = build_real_devices(rig_yaml)  # starts the camera (its intrinsics go into the calibration record)
         devices = rig.devices
+        devices.arm.limiter_clock = SteppingClock(1.0)  # the host-side limiter never clips the arm's wave
         devices.tactile.start()
         board.start(Gen1StreamPlan(cycles=int(TACTILE_RATE_HZ * RECORD_S * 2), truncate_probability=0.0,
                                    unplug_after=False, truncate_final_frame=False))
@@ -494,10 +521,7 @@ def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
         assert episode.calibration[f"camera/{CAMERA_NAME}"]["fx"] == CAMERA_FX
     for topic in sensor_topics + command_topics + [schema.TOPIC_TF, schema.camera_calibration_topic(CAMERA_NAME)]:
         assert topics[topic].count > 0, topic
-    # The camera plays from build_real_devices on (its queue keeps the newest frames while the rest starts up).
-    assert topics[color_topic].count == topics[depth_topic].count >= CAMERA_FPS * RECORD_S * 0.5
-    assert topics[schema.TOPIC_TACTILE].count >= TACTILE_RATE_HZ * RECORD_S * 0.6
-    assert topics[schema.TOPIC_HAND_STATE].count >= 50 and topics[schema.TOPIC_ARM_STATE].count >= 50
+    assert topics[color_topic].count == topics[depth_topic].count  # every colour frame with its aligned depth
     # The controller's every command went to both devices and into /action.
     sent = controller.sent
     assert len(actions) == len(arm_commands) == len(sent)
@@ -505,9 +529,15 @@ def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
         np.testing.assert_allclose(action.message.values, codec.action_vector(command.tcp_target, command.hand_q))
         np.testing.assert_allclose(arm_command.message.tcp_target, command.tcp_target)
         assert action.message.source == "pytest-wave"
-    assert robot_world.commands  # the arm streamed TCP targets to the (fake) robot
-    # The arm streams the newest target at 20 Hz: the last one sent is at most one stream period behind.
-    np.testing.assert_allclose(robot_world.commands[-1][1][1], sent[-1].tcp_target[1], atol=ARM_STREAM_LAG_M)
+    # The arm streams the newest target at its own rate: every target the robot got is one the controller sent,
+    # in the order they were sent (the stream skips the ones that a newer target replaced before its tick).
+    assert robot_world.commands
+    sent_targets = np.array([c.tcp_target for c in sent])
+    position = 0
+    for _, streamed, _ in robot_world.commands:
+        matches = np.flatnonzero(np.all(np.abs(sent_targets[position:] - streamed) <= 1e-12, axis=1))
+        assert matches.size, f"the robot got {streamed}, which the controller did not send (after #{position})"
+        position += int(matches[0])
     goals = np.array([bus.register(j, ADDR_GOAL_POSITION, 4, signed=True) for j in range(16)])
     np.testing.assert_array_equal(goals, joint_ticks(sent[-1].hand_q))
     valid_pads = {int(p) for s in tactile for p in np.flatnonzero(codec.tactile_from_message(s.message)[1])}

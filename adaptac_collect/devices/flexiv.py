@@ -13,8 +13,9 @@ until operational, optionally home (`PLAN-Home` in NRT_PLAN_EXECUTION) and zero 
 
 `command_tcp` only records the newest target (validated, unit quaternion, clamped into the workspace box). A
 streaming thread sends it at `command_rate_hz` (5..30 Hz), each step rate-limited host-side by
-`SafetyConfig.arm_max_*_speed` (timed by `limiter_clock`) on top of the robot-side velocity/acceleration limits. The thread also watches for
-faults and the E-stop: while either is active nothing is sent and `command_tcp` raises `DeviceError`;
+`SafetyConfig.arm_max_*_speed` (timed by `limiter_clock`) on top of the robot-side velocity/acceleration limits.
+The thread also watches for faults and the E-stop: while either is active nothing is sent and `command_tcp` raises
+`DeviceError`;
 `clear_fault()` recovers. A watchdog stops the arm (`Stop()`) when no command has arrived for
 `SafetyConfig.command_timeout_s`; the next command re-enters the streaming mode from the pose the arm is at.
 
@@ -72,12 +73,12 @@ class FlexivArm(Arm):
         limiter_clock: Callable[[], float] = time.monotonic,
     ):
         """`limiter_clock` (seconds) times the host-side rate limiter's steps: the time between two streamed targets
-        is what bounds their distance. Tests pass a deterministic clock to get exact steps; pacing, the watchdog and
-        the state stamps always use the real clocks."""
+        is what bounds their distance. Tests pass (or set, before start()) a deterministic clock to get exact steps;
+        pacing, the watchdog and the state stamps always use the real clocks."""
         self.config = config
         self.safety = safety or SafetyConfig()
         self._sleep = sleep
-        self._limiter_clock = limiter_clock
+        self.limiter_clock = limiter_clock
         self._rdk = None
         self._robot = None
         self._lock = threading.RLock()
@@ -154,7 +155,7 @@ class FlexivArm(Arm):
             self._robot.SwitchMode(self._rdk.Mode.NRT_CARTESIAN_MOTION_FORCE)
             self._robot.SetForceControlAxis(PURE_MOTION_AXES)
             current = np.asarray(self._robot.states().tcp_pose, dtype=np.float64)
-            self._limiter.reset(current, self._limiter_clock())
+            self._limiter.reset(current, self.limiter_clock())
             self._target = None
             self._streaming = True
 
@@ -199,7 +200,7 @@ class FlexivArm(Arm):
                         self._problem = problem
                         self._streaming = False
                     elif self._streaming and self._target is not None:
-                        pose = self._limiter.limit(self._target, self._limiter_clock())
+                        pose = self._limiter.limit(self._target, self.limiter_clock())
                         self._robot.SendCartesianMotionForce(
                             pose.tolist(),
                             ZERO_WRENCH,

@@ -59,7 +59,7 @@ ARRIVAL_TOLERANCE = 1e-12  # m or rad: closer than this is "on the target"
 RDK_DEFAULT_LIMITS = {"max_linear_vel": 0.5, "max_angular_vel": 1.0, "max_linear_acc": 2.0, "max_angular_acc": 5.0}
 
 
-# -- quaternions (w, x, y, z) -------------------------------------------------------------------------------------------
+# -- quaternions (w, x, y, z) ------------------------------------------------------------------------------------------
 def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
