@@ -187,7 +187,10 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
         numbers.append(number)
     assert numbers == sorted(set(numbers)) and numbers[-1] == CAMERA_FRAMES - 1  # in order, no repeats, to the end
     gaps = (numbers[-1] - numbers[0] + 1) - len(numbers)
-    assert skipped >= gaps  # every frame missing in the middle was counted as dropped
+    # Every frame missing in the middle was counted as dropped, and nothing else was (the driver's own count covers
+    # the camera's whole life, as `numbers` does: every frame it delivered is in the episode). The episode is charged
+    # those of them that happened once it was recording.
+    assert camera.dropped_samples() == gaps and skipped <= gaps
     # Publish times are the camera's own clock (the recording's stamps) plus the mapper's offset, which only ever
     # drops (it keeps the least-delayed arrival), and never run ahead of arrival (log time).
     camera_ns = np.array([round(synthetic_frame(n, CAMERA_FPS).timestamp_ms * 1e6) for n in numbers], dtype=np.int64)

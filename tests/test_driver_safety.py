@@ -1,4 +1,8 @@
-"""Property tests of the command safety layer: clamps, rate limiters, the workspace box, the watchdog."""
+"""Property tests of the command safety layer: clamps, rate limiters, the workspace box, the watchdog.
+
+No test here bounds how long anything takes: hypothesis runs without its per-example deadline (a wall-clock limit
+that a loaded machine breaks), and the watchdog thread's test waits for events instead of sleeping a fixed time.
+"""
 
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ LOWER = np.linspace(-1.0, -0.1, 16)
 UPPER = np.linspace(0.5, 2.5, 16)
 
 
+@settings(deadline=None)
 @given(vec16)
 def test_clamp_stays_within_limits_and_is_identity_inside(q):
     out = clamp_joints(q, LOWER, UPPER)
@@ -45,7 +50,7 @@ def test_clamp_rejects_non_finite_and_bad_shapes():
         clamp_joints(np.zeros(16), UPPER, LOWER)
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 @given(st.lists(st.tuples(vec16, st.floats(0.0, 0.5)), min_size=1, max_size=20), st.floats(0.1, 10.0))
 def test_joint_rate_limiter_bounds_steps_and_converges(commands, max_velocity):
     limiter = JointRateLimiter(max_velocity, max_step_dt_s=0.1)
@@ -75,7 +80,7 @@ quaternion = (
 position = arrays(np.float64, 3, elements=st.floats(-1, 1))
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 @given(st.lists(st.tuples(position, quaternion, st.floats(0.0, 0.3)), min_size=1, max_size=15))
 def test_pose_rate_limiter_bounds_linear_and_angular_steps(commands):
     linear, angular = 0.25, 1.0
@@ -107,6 +112,7 @@ def test_pose_limiter_reaches_target_and_validates():
         normalized_pose(np.array([0, 0, 0, 2.0, 0, 0, 0]))
 
 
+@settings(deadline=None)
 @given(arrays(np.float64, 3, elements=st.floats(-5, 5)))
 def test_workspace_box_clamps_position_only(p):
     box = WorkspaceBox((-0.5, -0.4, 0.0), (0.5, 0.4, 0.8))
@@ -118,7 +124,7 @@ def test_workspace_box_clamps_position_only(p):
         WorkspaceBox((0, 0, 0), (0, 1, 1))
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 @given(
     st.lists(
         st.one_of(st.tuples(st.just("kick"), st.floats(0, 1)), st.tuples(st.just("check"), st.floats(0, 1))),
@@ -148,6 +154,16 @@ def test_watchdog_fires_exactly_when_silence_exceeds_timeout(events, timeout):
     assert len(fired) == expected == dog.fire_count
 
 
+def _wait_for(condition, timeout_s=10.0) -> bool:
+    """Poll until `condition()`; a liveness guard, not a timing assertion."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
 def test_watchdog_thread_fires_and_survives_callback_errors():
     calls = []
 
@@ -157,19 +173,22 @@ def test_watchdog_thread_fires_and_survives_callback_errors():
 
     dog = Watchdog(0.05, on_timeout)
     dog.start()
+    thread = dog._thread
     try:
         time.sleep(0.1)
         assert calls == []  # never kicked: nothing to supervise
         dog.kick()
-        deadline = time.monotonic() + 1.0
-        while not calls and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert len(calls) == 1 and isinstance(dog.last_error, RuntimeError)
+        assert _wait_for(lambda: len(calls) == 1)
+        assert isinstance(dog.last_error, RuntimeError) and dog.fire_count == 1
+        time.sleep(0.1)  # silence goes on: still once per silence, however many checks ran meanwhile
+        assert len(calls) == 1 and dog.expired
+        assert thread.is_alive()  # the callback's exception did not kill the watchdog's thread ...
         dog.kick()
-        time.sleep(0.15)
-        assert len(calls) == 2  # re-armed by the kick, fired again
-        assert threading.active_count() >= 1
+        assert not dog.expired
+        assert _wait_for(lambda: len(calls) == 2)  # ... which fires again after the next kick and silence
+        assert dog.fire_count == 2 and thread.is_alive()
     finally:
         dog.stop()
+    assert not thread.is_alive()  # stop() ends the thread
     with pytest.raises(ValueError):
         Watchdog(0, lambda: None)
