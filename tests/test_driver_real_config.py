@@ -76,7 +76,11 @@ def test_duplicate_fingers_and_cameras_are_rejected(tmp_path):
 
 
 def test_build_real_rig_from_yaml_with_fake_devices(tmp_path, monkeypatch):
-    pytest.importorskip("pyrealsense2", reason="pyrealsense2 cannot be imported")
+    pytest.importorskip(
+        "pyrealsense2",
+        reason="pyrealsense2 cannot be imported: pip install 'adaptac[realsense]' (and apt-get install libusb-1.0-0)",
+        exc_type=ImportError,
+    )
     from fakes import flexivrdk_fake
     from fakes.dynamixel_bus import FakeDynamixelBus
     from fakes.paxini_board import FakePaxiniGen1Board
