@@ -227,3 +227,56 @@ def test_hand_model_hash_is_the_hash_of_the_attached_model(tmp_path):
     assert urdf and "<robot" in urdf
     assert robot["hand_model_sha256"] == hashlib.sha256(urdf.encode("utf-8")).hexdigest()
     assert robot["hand_model_sha256"] == LeapHandModel("right").model_hash()
+
+
+# ---- devices and tactile-zero, against the protocol fakes on pseudo-terminals ---------------------------------------
+def test_devices_lists_the_serial_devices_that_answer(tmp_path):
+    pytest.importorskip("serial", reason="pyserial is needed for the serial probes (pip install 'adaptac[paxini]')")
+    pytest.importorskip("dynamixel_sdk", reason="dynamixel-sdk is needed for the Dynamixel probe (adaptac[leap])")
+    from fakes.dynamixel_bus import FakeDynamixelBus
+    from fakes.paxini_board import FakePaxiniGen1Board, Gen1StreamPlan
+
+    paxini = FakePaxiniGen1Board()
+    paxini.start(Gen1StreamPlan(cycles=300, rate_hz=100.0, truncate_probability=0.0, unplug_after=False,
+                                truncate_final_frame=False))
+    bus = FakeDynamixelBus(motor_ids=range(4))
+    missing = "/dev/does-not-exist-adaptac"
+    try:
+        result = cli("devices", "--port", paxini.path, "--port", bus.path, "--port", missing, timeout=120)
+    finally:
+        paxini.close()
+        bus.close()
+    lines = result.stdout.splitlines()
+    assert any("paxini_gen1" in line and paxini.path in line for line in lines), result.stdout
+    assert any("dynamixel" in line and bus.path in line for line in lines), result.stdout
+    assert missing in result.stdout  # the broken port is reported, not a crash
+
+
+def test_tactile_zero_writes_the_rest_offsets(tmp_path):
+    pytest.importorskip("serial", reason="pyserial is needed for the PaXini drivers (pip install 'adaptac[paxini]')")
+    from fakes.paxini_board import FakePaxiniGen1Board, Gen1StreamPlan
+
+    board = FakePaxiniGen1Board()
+    rig = tmp_path / "rig.yaml"
+    out = tmp_path / "zero.npz"
+    rig.write_text(
+        "tactile:\n  backend: paxini_gen1\n  gen1:\n    idle_gap_s: 0.004\n    ports:\n"
+        f"      - {{path: {board.path}, finger_group_ee: middle, finger_group_ff: ring}}\n"
+    )
+    board.start(Gen1StreamPlan(cycles=400, truncate_probability=0.0, unplug_after=False, truncate_final_frame=False,
+                               constant_readings=True))
+    try:
+        result = cli("tactile-zero", "--config", rig, "--frames", "10", "--out", out, timeout=120)
+    finally:
+        board.close()
+    assert str(out) in result.stdout and out.exists()
+    with np.load(out) as data:
+        arrays = {k: data[k] for k in data.files}
+    offsets = [a for a in arrays.values() if a.shape == (8, 15, 3)]
+    assert len(offsets) == 1, {k: a.shape for k, a in arrays.items()}
+    offset = offsets[0]
+    assert not offset[:4].any()  # thumb and index pads: not on this board, untouched
+    assert offset[4:].any()  # middle and ring: measured from the board's constant rest readings
+
+    result = cli("tactile-zero", "--config", tmp_path / "missing.yaml", "--out", tmp_path / "z.npz", check=False)
+    assert result.returncode != 0 and "missing.yaml" in result.stderr
