@@ -280,3 +280,59 @@ def test_tactile_zero_writes_the_rest_offsets(tmp_path):
 
     result = cli("tactile-zero", "--config", tmp_path / "missing.yaml", "--out", tmp_path / "z.npz", check=False)
     assert result.returncode != 0 and "missing.yaml" in result.stderr
+
+
+# ---- record --rig real --config RIG.yaml (the fakes: RealSense playback, PaXini and Dynamixel ptys, flexivrdk) ------
+def test_record_rig_real_with_a_rig_yaml_of_fakes(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("pyrealsense2", reason="pyrealsense2 cannot be imported (pip install 'adaptac[realsense]')")
+    pytest.importorskip("serial", reason="pyserial is needed for the PaXini drivers (pip install 'adaptac[paxini]')")
+    pytest.importorskip("dynamixel_sdk", reason="dynamixel-sdk is needed for the LEAP driver (adaptac[leap])")
+    from fakes import flexivrdk_fake
+    from fakes.dynamixel_bus import FakeDynamixelBus
+    from fakes.paxini_board import FakePaxiniGen1Board
+    from fakes.realsense_recording import record_synthetic_rgbd
+
+    from adaptac_collect.cli import main
+
+    recording = tmp_path / "cam.db3"
+    record_synthetic_rgbd(recording, range(20))
+    board, bus = FakePaxiniGen1Board(), FakeDynamixelBus()
+    flexivrdk_fake.reset()
+    flexivrdk_fake.install(monkeypatch)  # flexivrdk is closed: its fake lives in this process, so main() runs here
+    flexivrdk_fake.FakeRobotWorld.create("Rizon4-424242")
+    rig_yaml = tmp_path / "rig.yaml"
+    rig_yaml.write_text(
+        "name: bench\n"
+        f"cameras:\n  - {{name: front, width: 64, height: 48, playback_file: {recording}}}\n"
+        f"tactile:\n  gen1:\n    ports:\n      - {{path: {board.path}}}\n"
+        f"hand:\n  port: {bus.path}\n"
+        "arm:\n  robot_sn: Rizon4-424242\n"
+    )
+    out = tmp_path / "real.mcap"
+    try:
+        code = main(["record", "--rig", "real", "--config", str(rig_yaml), "--duration", "1", "--output", str(out),
+                     "--quiet"])
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        board.close()
+        bus.close()
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    with Episode(out) as episode:
+        assert episode.info.rig == "bench"  # the RIG.yaml name
+        topics = episode.topics()
+        for topic in ("/camera/front/color", "/camera/front/depth", "/hand/state", "/arm/state"):
+            assert topics[topic].count > 0, topic
+        assert "<robot" in episode.hand_model_urdf
+        assert "camera/front" in episode.calibration
+    assert_clean_stop_real(out, captured.out)
+
+
+def assert_clean_stop_real(out: Path, stdout: str) -> None:
+    with Episode(out) as episode:
+        assert episode.end_record is not None
+        streams = list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message.streams
+        for stream in streams:
+            assert stream.written == stream.received - stream.dropped, stream.topic
+    assert "drops total" in stdout
