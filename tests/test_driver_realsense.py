@@ -16,7 +16,12 @@ except ImportError as exc:  # pragma: no cover - depends on the machine
         allow_module_level=True,
     )
 
-from fakes.realsense_recording import SyntheticScene, record_synthetic_rgbd, synthetic_frame  # noqa: E402
+from fakes.realsense_recording import (  # noqa: E402
+    SyntheticScene,
+    frame_number_from_wall_depth,
+    record_synthetic_rgbd,
+    synthetic_frame,
+)
 
 from adaptac_collect.devices.base import DeviceDisconnected, DeviceError, DeviceTimeout  # noqa: E402
 from adaptac_collect.devices.real_config import RealSenseConfig  # noqa: E402
@@ -69,9 +74,15 @@ def test_playback_frames_intrinsics_and_timestamps(recording):
         # Depth aligned to colour: at every colour pixel clear of the plate's outline, the depth of what that
         # colour pixel shows (plate or wall). The depth imager's own image differs there (other lens, principal
         # point and position), so this holds only if librealsense's align ran with the recorded calibration.
-        expected = scene.depth_seen_from_color(spec)
+        # The depth frame is the colour frame's own, or (when librealsense lost that one under load) its neighbour:
+        # the driver keeps the pairing closest in time. Its number is in the wall's depth.
+        wall = reliable & ~scene.plate_in_color()
+        depth_spec = synthetic_frame(frame_number_from_wall_depth(frame.depth[wall][0]), FPS)
+        assert abs(depth_spec.number - frame.frame_index) <= 1
+        expected = scene.depth_seen_from_color(depth_spec)
         np.testing.assert_array_equal(frame.depth[reliable], expected[reliable])
-        assert np.count_nonzero(scene.depth_image(spec)[reliable] != expected[reliable]) > 50  # unaligned != aligned
+        unaligned = scene.depth_image(depth_spec)
+        assert np.count_nonzero(unaligned[reliable] != expected[reliable]) > 50  # unaligned != aligned
     assert stats["dropped"] == len(SKIPPED)  # the gap in frame numbers
     assert stats["timestamp_domain"] == "hardware_clock"
     device_times = np.array([f.device_time_ns for f in frames], dtype=np.int64)

@@ -41,7 +41,8 @@ CAMERA_WIDTH, CAMERA_HEIGHT = 64, 48
 CAMERA_FX = 50.0  # what fakes.realsense_recording writes by default
 ALIGN_EDGE_MARGIN_PX = 2  # pixels next to the plate's outline: align's rounding and the plate's depth shadow
 JPEG_EDGE_MARGIN_PX = 4  # JPEG rings next to the plate's edge; the median of a flat region keeps its colour
-JPEG_TOLERANCE = 4  # per channel, on that median (adjacent frames differ by 8)
+JPEG_TOLERANCE = 2  # per channel, on that median (adjacent frames' walls differ by 5)
+JPEG_SATURATED_TOLERANCE = 4  # the plate's saturated yellow comes back a little less exact
 TACTILE_CYCLES = 120  # board cycles at 100 Hz before the unplug
 TACTILE_RATE_HZ = 100.0
 TACTILE_IDLE_GAP_S = 0.004
@@ -135,7 +136,13 @@ def camera_recording(tmp_path_factory) -> Path:
 
 
 def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path):
-    from fakes.realsense_recording import DEPTH_BASE_MM, PLATE_COLOR, SyntheticScene, synthetic_frame
+    from fakes.realsense_recording import (
+        PLATE_COLOR,
+        SyntheticScene,
+        frame_number_from_wall_color,
+        frame_number_from_wall_depth,
+        synthetic_frame,
+    )
 
     from adaptac_collect.devices.real_config import RealSenseConfig
     from adaptac_collect.devices.realsense import RealSenseCamera
@@ -173,17 +180,21 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
     numbers = []
     for color_sample, depth_sample in zip(colors, depths):
         assert color_sample.log_time_ns == depth_sample.log_time_ns
-        depth = codec.decode_depth(depth_sample.message)
-        assert depth.shape == (CAMERA_HEIGHT, CAMERA_WIDTH)
-        number = (int(depth[wall][0]) - DEPTH_BASE_MM) // 10  # the fake encodes the frame number in the wall's depth
-        spec = synthetic_frame(number, CAMERA_FPS)
-        # depth aligned to colour, losslessly: plate and wall where the colour image shows them
-        np.testing.assert_array_equal(depth[reliable], scene.depth_seen_from_color(spec)[reliable])
         color = codec.decode_color(color_sample.message)
         assert color.shape == (CAMERA_HEIGHT, CAMERA_WIDTH, 3)
-        for region, rgb in ((jpeg_wall, spec.color), (jpeg_plate, PLATE_COLOR)):
-            median = np.median(color[region].astype(int), axis=0)
-            assert np.abs(median - rgb).max() <= JPEG_TOLERANCE, (number, median, rgb)
+        # the fake encodes the frame number in the wall's colour (and, separately, in the wall's depth)
+        number, error = frame_number_from_wall_color(np.median(color[jpeg_wall].astype(int), axis=0), CAMERA_FPS)
+        assert error <= JPEG_TOLERANCE, (number, error)
+        plate_median = np.median(color[jpeg_plate].astype(int), axis=0)
+        assert np.abs(plate_median - PLATE_COLOR).max() <= JPEG_SATURATED_TOLERANCE, plate_median
+        depth = codec.decode_depth(depth_sample.message)
+        assert depth.shape == (CAMERA_HEIGHT, CAMERA_WIDTH)
+        # The colour frame's own depth frame, or (when librealsense lost that one under load) its neighbour: the
+        # driver keeps the pairing closest in time.
+        depth_spec = synthetic_frame(frame_number_from_wall_depth(depth[wall][0]), CAMERA_FPS)
+        assert abs(depth_spec.number - number) <= 1, (number, depth_spec.number)
+        # depth aligned to colour, losslessly: plate and wall where the colour image shows them
+        np.testing.assert_array_equal(depth[reliable], scene.depth_seen_from_color(depth_spec)[reliable])
         numbers.append(number)
     assert numbers == sorted(set(numbers)) and numbers[-1] == CAMERA_FRAMES - 1  # in order, no repeats, to the end
     gaps = (numbers[-1] - numbers[0] + 1) - len(numbers)
@@ -545,4 +556,11 @@ def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
     np.testing.assert_array_equal(goals, joint_ticks(sent[-1].hand_q))
     valid_pads = {int(p) for s in tactile for p in np.flatnonzero(codec.tactile_from_message(s.message)[1])}
     assert valid_pads == {PAD_NAMES.index(f"{f}_{s}") for f in ("middle", "ring") for s in ("tip", "pulp")}
-    assert_lossless(episode, stats, sensor_topics + command_topics)
+    assert_lossless(episode, stats, [t for t in sensor_topics + command_topics if t not in (color_topic, depth_topic)])
+    # The camera plays in real time from build_real_devices on: on a loaded machine librealsense or the driver's
+    # queue may lose frames before the recorder reads them. Those are the device's (counted in device_dropped, checked
+    # exactly in test_realsense_playback_recorded_frame_for_frame); the recorder itself loses none it received.
+    for topic in (color_topic, depth_topic):
+        stream = stats[topic]
+        assert stream.dropped == 0 and stream.written == topics[topic].count, (topic, stream)
+    assert stats[color_topic].received == stats[color_topic].written

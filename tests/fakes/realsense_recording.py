@@ -20,6 +20,7 @@ import numpy as np
 DEPTH_BASE_MM = 500
 FIRST_TIMESTAMP_MS = 1000.0
 SERIAL = "000123456789"
+COLOR_STEP = 5  # the wall's red rises (green falls) by this much per frame: unambiguous for frames 0..51
 PLATE_DEPTH_MM = 350  # a plate floating in front of the background wall
 PLATE_COLOR = (250, 250, 0)
 # The depth imager is not the colour imager: its own lens and principal point, 25 mm to the side (the extrinsics
@@ -43,9 +44,20 @@ def synthetic_frame(number: int, fps: int) -> SyntheticFrame:
     return SyntheticFrame(
         number,
         FIRST_TIMESTAMP_MS + number * 1000.0 / fps,
-        ((number * 8) % 256, (255 - number * 8) % 256, 128),
+        ((number * COLOR_STEP) % 256, (255 - number * COLOR_STEP) % 256, 128),
         DEPTH_BASE_MM + 10 * number,
     )
+
+
+def frame_number_from_wall_depth(depth_mm: int) -> int:
+    return (int(depth_mm) - DEPTH_BASE_MM) // 10
+
+
+def frame_number_from_wall_color(rgb, fps: int, numbers=range(52)) -> tuple[int, float]:
+    """The frame whose wall colour is closest to `rgb`, and how far off it is (max over channels)."""
+    errors = {n: float(np.abs(np.asarray(rgb, float) - synthetic_frame(n, fps).color).max()) for n in numbers}
+    number = min(errors, key=errors.get)
+    return number, errors[number]
 
 
 @dataclass(frozen=True)
