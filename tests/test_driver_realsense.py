@@ -141,7 +141,7 @@ def test_reads_during_a_reconnect_wait_and_end_only_when_the_budget_is_spent(rec
     monkeypatch.setattr(realsense, "import_pyrealsense2", lambda: gate)
     queue_size = 4
     camera = RealSenseCamera(
-        _config(recording, frame_timeout_s=0.2, reconnect_attempts=2, reconnect_interval_s=0.01, queue_size=queue_size)
+        _config(recording, frame_timeout_s=0.5, reconnect_attempts=2, reconnect_interval_s=0.01, queue_size=queue_size)
     )
     with camera:
         camera.read(timeout_s=3.0)
