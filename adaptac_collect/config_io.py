@@ -10,8 +10,11 @@ from pathlib import Path
 import yaml
 
 
-class ConfigError(ValueError):
-    pass
+from adaptac_collect.errors import AdaptacError
+
+
+class ConfigError(AdaptacError, ValueError):
+    """A config file or `--set` override that does not fit the config dataclasses."""
 
 
 def _convert(value, annotation, where: str):
@@ -79,7 +82,12 @@ def from_dict(cls, data: dict, where: str = ""):
     if unknown:
         raise ConfigError(f"{where or cls.__name__}: unknown key(s) {unknown}; valid keys are {sorted(names)}")
     values = {k: _convert(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
-    return cls(**values)
+    try:
+        return cls(**values)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as exc:  # the dataclass's own validation: name the section it came from
+        raise ConfigError(f"{where or cls.__name__}: {exc}") from exc
 
 
 def load_file(path: str | Path) -> dict:

@@ -1,11 +1,15 @@
-"""Helpers every `adaptac-collect` sub-command shares: error exit and the recording progress line."""
+"""What every `adaptac-collect` sub-command shares: the one place errors are printed, the session options, `--set`,
+and the recording progress line."""
 
 from __future__ import annotations
 
 import sys
 
+from adaptac_collect.errors import AdaptacError
+
 EXIT_FAILED = 1
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
 
 
 def fail(message: str) -> int:
@@ -14,8 +18,45 @@ def fail(message: str) -> int:
     return EXIT_FAILED
 
 
+def run_command(func, args) -> int:
+    """Run one sub-command. An expected failure (`AdaptacError`, a file that cannot be read or written) is printed
+    as one `error:` line naming the problem, never as a traceback; anything else is a bug and keeps its traceback."""
+    try:
+        return func(args)
+    except AdaptacError as exc:
+        return fail(str(exc))
+    except OSError as exc:  # a full disk, a missing file, no permission
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        return fail(f"{exc.strerror or exc}{where}")
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def add_set_argument(parser, example: str) -> None:
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=None,
+                        help=f"override a config value, e.g. --set {example} (repeatable)")
+
+
+def add_session_arguments(parser, duration: float, episodes_help: str = "episodes to record in a row, one file "
+                          "each (the sim scene is reset and re-seeded between them)") -> None:
+    """--duration, --episodes, --pacing, --out (a folder) and --output (a file): the same for every command that
+    records a session."""
+    parser.add_argument("--duration", type=float, default=duration,
+                        help=f"seconds per episode (default {duration:g}); 0 = until Ctrl-C")
+    parser.add_argument("--episodes", type=int, default=1, help=episodes_help)
+    parser.add_argument("--pacing", choices=("auto", "lockstep", "realtime"), default="auto",
+                        help="auto (default): lockstep on the sim rig (sim time is the clock: exact rates and stamps, "
+                             "as fast as the CPU allows), real time elsewhere; realtime: pace the sim to the wall "
+                             "clock")
+    parser.add_argument("--out", default="episodes", metavar="DIR",
+                        help="dataset folder; episodes go to DIR/<task>/ (default: ./episodes)")
+    parser.add_argument("--output", metavar="FILE.mcap",
+                        help="exact episode file (with --episodes N: FILE_000.mcap, FILE_001.mcap, ...)")
+
+
 def progress_printer(quiet: bool):
-    """A `Recorder.run(progress=...)` callback: per-stream written counts (and drops) about once a second."""
+    """A progress callback: per-stream written counts (and drops) about once a second."""
 
     def show(recorder) -> None:
         if quiet:

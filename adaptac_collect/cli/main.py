@@ -3,79 +3,41 @@
 from __future__ import annotations
 
 import argparse
-import math
-import signal
 import sys
-import threading
-from pathlib import Path
 
-from adaptac_collect.cli.common import EXIT_FAILED, EXIT_USAGE, fail, progress_printer
+from adaptac_collect.cli.common import (
+    EXIT_FAILED,
+    EXIT_USAGE,
+    add_session_arguments,
+    add_set_argument,
+    fail,
+    progress_printer,
+    run_command,
+)
 
 
 # ---- record -------------------------------------------------------------------------------------------------------
-def _record_config(args):
-    from adaptac_collect import config_io
-    from adaptac_collect.session.record_config import RecordConfig
+def cmd_record(args) -> int:
+    from adaptac_collect.session.record_config import build_recording_rig, load_record_config
+    from adaptac_collect.session.runner import EpisodeSetup, SessionConfig, SessionRunner
 
-    if args.rig == "real":  # for the real rig, --config is the RIG.yaml itself
-        return RecordConfig(real=args.config)
-    data = config_io.load_file(args.config) if args.config else {}
-    data = config_io.apply_overrides(data, args.set or [])
-    config = config_io.from_dict(RecordConfig, data)
+    # With --rig real, --config is the RIG.yaml itself and --set overrides its keys.
+    real = args.rig == "real"
+    config = load_record_config(None if real else args.config, None if real else args.set)
     if args.hand:
         config = config.with_hand(args.hand)
-    return config
 
+    def build(index: int) -> EpisodeSetup:
+        rig, controller = build_recording_rig(args.rig, config.for_episode(index), replay_source=args.source,
+                                              real_rig_file=args.config if real else None,
+                                              real_overrides=args.set if real else None)
+        return EpisodeSetup(rig, controller)
 
-def cmd_record(args) -> int:
-    from adaptac_collect.config_io import ConfigError
-    from adaptac_collect.contract.reader import Episode
-    from adaptac_collect.contract.summary import format_summary, summarize
-    from adaptac_collect.contract.writer import EpisodeExistsError
-    from adaptac_collect.session.recorder import Recorder
-    from adaptac_collect.session.record_config import build_recording_rig
-
-    from adaptac_collect.devices.base import DeviceError
-    from adaptac_collect.contract.reader import EpisodeError
-
-    try:
-        config = _record_config(args)
-        rig, controller = build_recording_rig(args.rig, config, replay_source=args.source)
-    except (ConfigError, FileNotFoundError, ValueError, DeviceError, EpisodeError) as exc:
-        return fail(str(exc))
-    from adaptac_collect.session.rigs import episode_path_for, new_episode_info
-
-    info = new_episode_info(args.task, args.operator, rig)
-    path = Path(args.output) if args.output else episode_path_for(args.out, args.task, info)
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-        signal.signal(signum, signal.SIG_DFL)  # a second signal stops at once; repair recovers the file
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    try:
-        recorder = Recorder(path, info, rig.devices, controller, config.recorder, calibration=rig.calibration,
-                            robot=rig.robot, hand_model_urdf=rig.hand_model_urdf,
-                            static_transforms=rig.static_transforms)
-    except EpisodeExistsError as exc:
-        rig.close()
-        return fail(str(exc))
-    duration = math.inf if args.duration <= 0 else args.duration
-    if not args.quiet:
-        print(f"recording {path} on the {rig.name} rig" + (f" for {args.duration:g} s" if math.isfinite(duration)
-                                                            else " until Ctrl-C"))
-    try:
-        episode_path = recorder.run(duration, progress=progress_printer(args.quiet), stop_event=stop)
-    except (RuntimeError, DeviceError) as exc:
-        return fail(str(exc))
-    finally:
-        rig.close()
-    if not args.quiet and sys.stdout.isatty():
-        print()
-    with Episode(episode_path) as episode:
-        print(format_summary(summarize(episode)))
+    runner = SessionRunner(build, task=args.task, operator=args.operator, recorder_config=config.recorder,
+                           config=SessionConfig(episodes=args.episodes, duration_s=args.duration, pacing=args.pacing),
+                           out_dir=args.out, output=args.output, quiet=args.quiet,
+                           progress=progress_printer(args.quiet))
+    runner.run()
     return 0
 
 
@@ -131,14 +93,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "replay: re-record an episode (--source); real: hardware (--config RIG.yaml)")
     record.add_argument("--task", default="demo", help="task name (also the sub-folder of --out)")
     record.add_argument("--operator", default="unknown", help="who demonstrates")
-    record.add_argument("--duration", type=float, default=10.0, help="seconds to record; 0 = until Ctrl-C")
-    record.add_argument("--out", default="episodes", help="dataset root directory (default: ./episodes)")
-    record.add_argument("--output", help="exact episode path (overrides --out naming)")
+    add_session_arguments(record, duration=10.0)
     record.add_argument("--hand", choices=("right", "left"), help="hand side (default from config: right)")
     record.add_argument("--config", help="YAML/TOML file with sections sim, synthetic, replay, recorder; "
                         "with --rig real, the RIG.yaml (see examples/RIG.yaml)")
-    record.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. "
-                        "--set sim.camera_hz=15 (repeatable)")
+    add_set_argument(record, "sim.camera_hz=15")
     record.add_argument("--source", help="episode to replay (with --rig replay)")
     record.add_argument("--quiet", action="store_true", help="no progress line")
     record.set_defaults(func=cmd_record)
@@ -178,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
-    return args.func(args)
+    return run_command(args.func, args)
 
 
 if __name__ == "__main__":

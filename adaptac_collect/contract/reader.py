@@ -24,13 +24,14 @@ from mcap.records import Chunk
 from mcap_protobuf.decoder import DecoderFactory
 
 from adaptac_collect.contract import schema
+from adaptac_collect.errors import AdaptacError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
-class EpisodeError(Exception):
+class EpisodeError(AdaptacError):
     """An episode cannot be read. The message names the file, the problem and the fix."""
 
     def __init__(self, path: os.PathLike | str, problem: str, fix: str = ""):

@@ -23,12 +23,13 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from adaptac_collect import __version__
 from adaptac_collect.contract import schema
+from adaptac_collect.errors import AdaptacError
 
 RECORDING_SUFFIX = ".recording"
 EPISODE_SUFFIX = ".mcap"
 
 
-class EpisodeExistsError(FileExistsError):
+class EpisodeExistsError(AdaptacError, FileExistsError):
     pass
 
 

@@ -14,10 +14,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from adaptac_collect.errors import AdaptacError
+
 from retarget.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
 
 
-class DeviceError(RuntimeError):
+class DeviceError(AdaptacError, RuntimeError):
     """A device failed; the message names the device and what to do."""
 
 

@@ -257,8 +257,7 @@ def build_real_devices(rig_yaml: str | Path, overrides: list[str] | None = None)
     from adaptac_collect.devices.leap_dynamixel import LeapDynamixelHand
     from adaptac_collect.devices.paxini import make_tactile_sensor
     from adaptac_collect.devices.realsense import open_realsense_cameras
-    from adaptac_collect.session.recorder import RigDevices
-    from adaptac_collect.session.rigs import Rig
+    from adaptac_collect.devices.rig import Rig, RigDevices
 
     config = load_rig_config(rig_yaml, overrides)
     hand = LeapDynamixelHand(config.hand, config.safety) if config.hand is not None else None

@@ -39,6 +39,7 @@ from adaptac_collect.devices.base import (
     TactileSensor,
 )
 from adaptac_collect.contract.writer import EpisodeWriter, WriterConfig
+from adaptac_collect.devices.rig import RigDevices
 
 _STOP = object()
 
@@ -117,21 +118,6 @@ class RecorderConfig:
 
 
 @dataclass
-class RigDevices:
-    """The devices one recording uses; any may be absent."""
-
-    cameras: dict[str, Camera] = field(default_factory=dict)
-    tactile: TactileSensor | None = None
-    hand: Hand | None = None
-    arm: Arm | None = None
-    operator: OperatorHandSource | None = None
-    operator_camera: str = ""
-
-    def all(self) -> list:
-        return [*self.cameras.values(), *(d for d in (self.tactile, self.hand, self.arm, self.operator) if d)]
-
-
-@dataclass
 class StreamCounters:
     topic: str
     received: int = 0
@@ -173,7 +159,11 @@ class Recorder:
         robot: dict[str, str] | None = None,
         hand_model_urdf: str | None = None,
         static_transforms: list[tuple[str, str, np.ndarray]] | None = None,
+        clock_ns: Callable[[], int] = clock.now_ns,
     ):
+        # The recording's clock: the process clock, or a lockstep rig's sim clock (then stats, the repeated /tf and
+        # the end record are stamped on the episode's own timeline, whatever the wall clock does).
+        self._now = clock_ns
         self.config = config
         self.devices = devices
         self.controller = controller
@@ -192,6 +182,8 @@ class Recorder:
         self.error: BaseException | None = None
         self.episode_path: Path | None = None
         self._last_stats_message = None
+        self._apply_counters: dict | None = None
+        self.end_record_extra: dict[str, str] = {}  # added to the end record (the session's pacing, the policy's plans)
         self.realtime_loops = {"granted": 0, "denied": 0}  # device loops that got / didn't get SCHED_FIFO
 
     # ---- bookkeeping -------------------------------------------------------------------------------------------
@@ -283,13 +275,13 @@ class Recorder:
                 self._enqueue(depth_topic, depth, frame.host_time_ns, frame.device_time_ns, depth_counters)
 
     def _control_loop(self) -> None:
-        period = 1.0 / self.config.control_rate_hz
+        period = 1.0 / self.control_rate_hz(self.controller)
         hand_names = self.devices.hand.joint_names if self.devices.hand is not None else ()
         counters = {t: self._counters(t) for t in (schema.TOPIC_HAND_COMMAND, schema.TOPIC_ARM_COMMAND,
                                                    schema.TOPIC_ACTION)}
         next_tick = time.monotonic()
         while not self._stop.is_set():
-            now = clock.now_ns()
+            now = self._now()
             try:
                 command: Command | None = self.controller.step(now)
             except Exception as exc:  # noqa: BLE001 - a failing controller must not end the recording silently
@@ -297,12 +289,49 @@ class Recorder:
                 command = None
             if command is not None:
                 self._send(command, now, hand_names, counters)
+            on_tick = getattr(self.controller, "after_tick", None)
+            if on_tick is not None:
+                on_tick()
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
             else:
                 next_tick = time.monotonic()  # fell behind: don't try to catch up with a burst
+
+    def control_rate_hz(self, controller: Controller | None) -> float:
+        """A controller with its own rate (the policy: 5 Hz) is ticked at it; the others at the recorder's."""
+        rate = getattr(controller, "rate_hz", None)
+        return float(rate) if rate else self.config.control_rate_hz
+
+    def apply(self, command: Command | None, now_ns: int) -> None:
+        """Send one command to the hand and arm and log it, as the control loop does: the lockstep session runner's
+        way of driving the rig from its own thread (then the recorder has no controller of its own)."""
+        if command is None:
+            return
+        hand_names = self.devices.hand.joint_names if self.devices.hand is not None else ()
+        if self._apply_counters is None:
+            self._apply_counters = {t: self._counters(t) for t in (schema.TOPIC_HAND_COMMAND,
+                                                                    schema.TOPIC_ARM_COMMAND, schema.TOPIC_ACTION)}
+        self._send(command, now_ns, hand_names, self._apply_counters)
+
+    def received(self, topics: list[str]) -> int:
+        """Samples the device loops have taken from the devices, over the given streams."""
+        with self._lock:
+            return sum(self._streams[t].received for t in topics if t in self._streams)
+
+    def backlog(self) -> tuple[int, int]:
+        """(most raw frames waiting for an encoder on any camera, messages waiting for the writer)."""
+        frames = max((q.qsize() for q in self._frame_queues.values()), default=0)
+        return frames, self._writer_queue.qsize()
+
+    @property
+    def frame_queue_capacity(self) -> int:
+        return self.config.frame_queue_capacity
+
+    @property
+    def writer_queue_capacity(self) -> int:
+        return self.config.writer_queue_capacity
 
     @staticmethod
     def _note_error(counters: StreamCounters, message: str) -> None:
@@ -413,7 +442,7 @@ class Recorder:
     def _writer_loop(self) -> None:
         _lower_thread_priority(self.config.background_niceness)
         try:
-            now = clock.now_ns()
+            now = self._now()
             self._write_static(now)
             next_stats = now + int(self.config.stats_interval_s * 1e9)
             while True:
@@ -421,7 +450,7 @@ class Recorder:
                     item = self._writer_queue.get(timeout=0.1)
                 except queue.Empty:
                     item = None
-                now = clock.now_ns()
+                now = self._now()
                 if now >= next_stats:
                     self._write_stats(now)
                     if self._static_transforms:
@@ -437,7 +466,7 @@ class Recorder:
                 counters.written += 1
                 counters.window_count += 1
                 counters.max_queue_depth = max(counters.max_queue_depth, self._writer_queue.qsize())
-            self._write_stats(clock.now_ns())
+            self._write_stats(self._now())
         except BaseException as exc:  # disk full, permission, ...: keep what is on disk, stop everything
             self.error = exc
             self._stop.set()
@@ -452,7 +481,7 @@ class Recorder:
     def start(self) -> None:
         if self.config.gil_switch_interval_s > 0:
             sys.setswitchinterval(self.config.gil_switch_interval_s)  # process-wide; see RecorderConfig
-        self._started_ns = clock.now_ns()
+        self._started_ns = self._now()
         self._cpu_start = time.process_time()
         d = self.devices
         try:
@@ -553,13 +582,15 @@ class Recorder:
     def _end_record(self) -> dict[str, str]:
         with self._lock:
             streams = list(self._streams.values())
+        end_ns = self._now()
         return {
-            "end_time_ns": str(clock.now_ns()),
-            "duration_s": f"{(clock.now_ns() - self._started_ns) / 1e9:.3f}",
+            "end_time_ns": str(end_ns),
+            "duration_s": f"{(end_ns - self._started_ns) / 1e9:.3f}",
             "total_dropped": str(sum(c.dropped + c.device_dropped() for c in streams)),
             "disconnected": ",".join(c.topic for c in streams if c.disconnected),
             "errors": "; ".join(f"{c.topic}: {c.errors} ({c.last_error})" for c in streams if c.errors),
             "realtime_device_loops": f"{self.realtime_loops['granted']} granted, {self.realtime_loops['denied']} denied",
+            **self.end_record_extra,
         }
 
     # ---- live view for progress --------------------------------------------------------------------------------
@@ -569,4 +600,4 @@ class Recorder:
 
     @property
     def elapsed_s(self) -> float:
-        return (clock.now_ns() - self._started_ns) / 1e9 if self._started_ns else 0.0
+        return (self._now() - self._started_ns) / 1e9 if self._started_ns else 0.0

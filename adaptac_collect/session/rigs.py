@@ -3,57 +3,16 @@
 from __future__ import annotations
 
 import uuid
-from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 from adaptac_collect import __version__, clock
 from adaptac_collect.contract import schema
-from adaptac_collect.session.recorder import RigDevices
+from adaptac_collect.errors import UsageError
+from adaptac_collect.devices.rig import Rig, RigDevices, camera_calibration, finish_rig
+
+__all__ = ["RIG_NAMES", "Rig", "RigDevices", "camera_calibration", "episode_path_for", "new_episode_info"]
 
 RIG_NAMES = ("sim", "synthetic", "replay", "real")
-
-
-@dataclass
-class Rig:
-    name: str
-    devices: RigDevices
-    hand_side: str = "right"
-    hand_model_urdf: str | None = None
-    robot: dict[str, str] = field(default_factory=dict)
-    calibration: dict = field(default_factory=dict)
-    static_transforms: list[tuple[str, str, np.ndarray]] = field(default_factory=list)
-    handle: object = None  # the object owning the devices (SimRig, ReplayRig, ...)
-
-    def close(self) -> None:
-        for device in self.devices.all():
-            try:
-                device.close()
-            except Exception:  # noqa: BLE001
-                pass
-        close = getattr(self.handle, "close", None)
-        if close is not None:
-            close()
-
-
-def camera_calibration(name: str, camera) -> dict:
-    k = camera.intrinsics
-    return {
-        "camera": name,
-        "width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
-        "distortion_model": k.distortion_model, "distortion": list(k.distortion), "depth_scale_m": k.depth_scale_m,
-        "base_from_camera": np.asarray(camera.extrinsics_base_from_camera).tolist(),
-    }
-
-
-def _finish(rig: Rig) -> Rig:
-    for name, camera in rig.devices.cameras.items():
-        rig.calibration[f"camera/{name}"] = camera_calibration(name, camera)
-        rig.static_transforms.append(
-            (schema.FRAME_BASE, schema.camera_frame(name), np.asarray(camera.extrinsics_base_from_camera))
-        )
-    return rig
 
 
 def build_sim_rig(config=None) -> Rig:
@@ -73,7 +32,7 @@ def build_sim_rig(config=None) -> Rig:
                "arm": "sim 6-DoF end effector (stands in for Flexiv Rizon 4)"},
         handle=sim,
     )
-    return _finish(rig)
+    return finish_rig(rig)
 
 
 def build_synthetic_rig(config=None) -> Rig:
@@ -90,7 +49,7 @@ def build_synthetic_rig(config=None) -> Rig:
         ),
         robot={"hand": "synthetic", "arm": "synthetic"},
     )
-    return _finish(rig)
+    return finish_rig(rig)
 
 
 def new_episode_info(task: str, operator: str, rig: Rig) -> schema.EpisodeInfo:
@@ -128,16 +87,15 @@ def build_replay_rig(episode_path, config=None) -> Rig:
         robot={**replay.episode.metadata.get(schema.METADATA_ROBOT, {}), "replayed_from": str(episode_path)},
         handle=replay,
     )
-    return _finish(rig)
+    return finish_rig(rig)
 
 
-def build_real_rig(rig_yaml) -> Rig:
-    """The real rig from a RIG.yaml (drivers are optional extras)."""
+def build_real_rig(rig_yaml, overrides: list[str] | None = None) -> Rig:
+    """The real rig from a RIG.yaml (drivers are optional extras), with `--set key=value` overrides of its keys."""
     if not rig_yaml:
-        raise ValueError("--rig real needs --config RIG.yaml with a `real:` entry naming the rig file "
-                         "(see examples/RIG.yaml)")
+        raise UsageError("--rig real needs --config RIG.yaml, the rig file (see examples/RIG.yaml)")
     try:
         from adaptac_collect.devices.real_config import build_real_devices
     except ModuleNotFoundError as exc:
-        raise ValueError(f"the real-rig drivers are not available in this installation ({exc})") from exc
-    return _finish(build_real_devices(rig_yaml))
+        raise UsageError(f"the real-rig drivers are not available in this installation ({exc})") from exc
+    return finish_rig(build_real_devices(rig_yaml, overrides))

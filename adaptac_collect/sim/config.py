@@ -106,6 +106,9 @@ class SimRigConfig:
     objects: tuple[ObjectSpec, ...] = DEFAULT_OBJECTS
     object_position_jitter_m: float = 0.0  # uniform xy jitter of the initial object positions, drawn from `seed`
     realtime: bool = True  # threaded mode: pace physics to the wall clock (False: as fast as the CPU allows)
+    # threaded, real time: behind the wall clock by more than a camera period, renders are shed; by more than this,
+    # the sim clock slips (is re-anchored), so a sample's stamp is never further than this from its receipt
+    realtime_max_lag_s: float = 0.02
     seed: int = 0
     taxel_sigma_m: float = 0.003  # Gaussian spread of a contact over the taxels
     contact_friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)

@@ -1,10 +1,14 @@
 """The simulated rig: LEAP hand on a 6-DoF end effector over a table with objects, an RGB-D camera and 8 tactile pads.
 
 Two ways to run it:
-- threaded: `rig.start()` (or any device's `start()`) runs physics in a background thread paced to the wall clock;
-  device reads block until the next sample; `rig.close()` stops it and further reads raise DeviceDisconnected.
-- lockstep: `rig.advance(seconds)` steps synchronously in the caller's thread and publishes the samples that fall due,
-  stamped `rig.start_ns + sim_time_ns`: deterministic, and as fast as the CPU allows.
+- lockstep (no person in the loop): `rig.use_lockstep()`, then `rig.advance(seconds)` / `rig.advance_to(sim_ns)`
+  step synchronously in the caller's thread and publish the samples that fall due, stamped `rig.now_ns()` =
+  `rig.start_ns + sim_time_ns` (host and device stamps alike): deterministic, every stream at exactly its rate, as
+  fast as the CPU allows.
+- threaded (a person in the loop): `rig.start()` (or any device's `start()`) runs physics in a background thread
+  paced to the wall clock; device reads block until the next sample; `rig.close()` stops it and further reads raise
+  DeviceDisconnected. When the CPU cannot keep up it first sheds camera renders, then lets the sim clock slip
+  (re-anchors it on the wall clock), so stamps never drift apart; `stats()` reports both.
 """
 
 from __future__ import annotations
@@ -91,6 +95,11 @@ class SimRig:
         self._render_seconds = 0.0
         self._rtf_wall_s = (0.0, 0.0)
         self._rtf_sim_ns = (0, 0)
+        self._lockstep_wall_s = 0.0  # wall time spent stepping in lockstep (waits between advances excluded)
+        self._renders_shed = 0  # threaded: camera frames not rendered because physics ran late
+        self._clock_slips = 0  # threaded: times the sim clock was re-anchored because it fell too far behind
+        self._slipped_s = 0.0
+        self._lag_s = 0.0  # threaded: how far the sim clock is behind the wall clock now
 
         self.reset()
         self.start_ns = now_ns()
@@ -124,6 +133,24 @@ class SimRig:
     @property
     def sim_time_ns(self) -> int:
         return self._sim_ns
+
+    def now_ns(self) -> int:
+        """The rig's clock on the process timeline: what a sample published now is stamped with."""
+        return self.start_ns + self._sim_ns
+
+    def use_lockstep(self) -> None:
+        """Commit to lockstep: device `start()` calls then leave the physics to `advance()` (no thread)."""
+        if self._mode == "threaded":
+            raise RuntimeError("SimRig already runs its own physics thread; create a new SimRig for lockstep use")
+        self._mode = "lockstep"
+
+    def published_total(self) -> int:
+        """Samples published so far, over all devices."""
+        return sum(device.published for device in self._devices)
+
+    def pending(self) -> int:
+        """Samples published and not read yet, over all devices (a lockstep driver waits for 0 before stepping)."""
+        return sum(device.pending() for device in self._devices)
 
     @property
     def mode(self) -> str | None:
@@ -198,7 +225,13 @@ class SimRig:
         if self._streams["tactile"].due(self._sim_ns):
             self._publish_tactile()
         if self._streams["camera"].due(self._sim_ns) and self.config.camera_enabled:
-            self._publish_camera()
+            if self._lag_s > self._stream_period_s("camera"):
+                self._renders_shed += 1  # threaded and late: the render is what can be shed, physics is not
+            else:
+                self._publish_camera()
+
+    def _stream_period_s(self, name: str) -> float:
+        return self._streams[name].period_ns / NS_PER_S
 
     def _stamps(self) -> tuple[int, int]:
         device = self.start_ns + self._sim_ns
@@ -246,13 +279,30 @@ class SimRig:
                                "use: create a rig and call advance() without start()")
         if seconds < 0:
             raise ValueError(f"advance() needs a non-negative duration, got {seconds}")
+        self._step_lockstep(int(round(seconds * NS_PER_S / self._dt_ns)))
+
+    def advance_to(self, sim_ns: int) -> None:
+        """Step until the sim clock reaches `sim_ns`: the first physics step at or after it (an absolute schedule:
+        no rounding error accumulates over many calls)."""
+        if self._closed:
+            raise DeviceDisconnected("SimRig is closed; create a new SimRig")
+        self._step_lockstep(max(0, -(-int(sim_ns) // self._dt_ns) - self._sim_ns // self._dt_ns))
+
+    def _step_lockstep(self, steps: int) -> None:
+        if self._mode == "threaded":
+            raise RuntimeError("SimRig runs its own physics thread (start() was called); advance() is for lockstep "
+                               "use: create a rig and call advance() without start()")
         self._mode = "lockstep"
-        steps = int(round(seconds * NS_PER_S / self._dt_ns))
         wall0, sim0 = time.perf_counter(), self._sim_ns
         with self._lock:
             for _ in range(steps):
                 self._step_and_publish()
-        self._rtf_wall_s, self._rtf_sim_ns = (wall0, time.perf_counter()), (sim0, self._sim_ns)
+        # real-time factor over the whole lockstep run (since the first advance), not only this call
+        if self._rtf_sim_ns == (0, 0):
+            self._rtf_wall_s, self._rtf_sim_ns = (wall0, wall0), (sim0, sim0)
+        self._lockstep_wall_s += time.perf_counter() - wall0
+        self._rtf_wall_s = (self._rtf_wall_s[0], self._rtf_wall_s[0] + self._lockstep_wall_s)
+        self._rtf_sim_ns = (self._rtf_sim_ns[0], self._sim_ns)
 
     # -- threaded ------------------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -285,12 +335,24 @@ class SimRig:
             ready.set()
             wall0, sim0 = time.perf_counter(), self._sim_ns
             self._rtf_wall_s, self._rtf_sim_ns = (wall0, wall0), (sim0, sim0)
+            anchor_wall, anchor_sim = wall0, sim0  # the wall time the sim clock is pinned to
+            max_lag_s = self.config.realtime_max_lag_s
             while not self._stop.is_set():
                 if self.config.realtime:
-                    ahead_s = (self._sim_ns - sim0) / NS_PER_S - (time.perf_counter() - wall0)
+                    ahead_s = (self._sim_ns - anchor_sim) / NS_PER_S - (time.perf_counter() - anchor_wall)
                     if ahead_s > 0:
+                        self._lag_s = 0.0
                         time.sleep(min(ahead_s, PACING_SLEEP_MAX_S))
                         continue
+                    self._lag_s = -ahead_s
+                    if self._lag_s > max_lag_s:
+                        # Even without renders physics cannot keep up: let the sim clock slip instead of stamping
+                        # samples ever later than they are received.
+                        anchor_wall, anchor_sim = time.perf_counter(), self._sim_ns
+                        self.start_ns = now_ns() - self._sim_ns
+                        self._clock_slips += 1
+                        self._slipped_s += self._lag_s
+                        self._lag_s = 0.0
                 with self._lock:
                     self._step_and_publish()
                 self._rtf_wall_s, self._rtf_sim_ns = (wall0, time.perf_counter()), (sim0, self._sim_ns)
@@ -317,6 +379,9 @@ class SimRig:
             "real_time_factor": self.real_time_factor(),
             "frames_rendered": self._render_count,
             "mean_render_ms": 1e3 * self._render_seconds / self._render_count if self._render_count else 0.0,
+            "renders_shed": self._renders_shed,
+            "clock_slips": self._clock_slips,
+            "slipped_s": self._slipped_s,
             "dropped": {d.name: d.dropped for d in self._devices},
             "published": {d.name: d.published for d in self._devices},
         }
