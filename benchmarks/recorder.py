@@ -1,61 +1,371 @@
-"""Recorder throughput on this machine: synthetic 1280x720 RGB-D at 30 Hz, tactile/hand/arm at 100 Hz.
+"""Recorder throughput on this machine: replayed 1280x720 RGB-D at 30 Hz, tactile/hand/arm at 100 Hz.
 
-    python benchmarks/recorder.py                 # 60 s, the figures in BENCHMARKS.md
-    python benchmarks/recorder.py --seconds 10    # quicker
-    python benchmarks/recorder.py --no-sim        # skip the sim rig's real-time factor
+    python benchmarks/recorder.py                   # 60 s, the figures in BENCHMARKS.md
+    python benchmarks/recorder.py --duration 10     # quicker (--seconds is the same option)
+    python benchmarks/recorder.py --no-sim          # skip the sim rig's real-time factor
+    python benchmarks/recorder.py --json out.json   # the figures as JSON too
 
-Goals (issue 2): 0 drops, <= 1 core of CPU, worst inter-stream skew <= 5 ms; MB per minute reported. Also the simulated
-rig's real-time factor (physics + 30 Hz camera) and its physics-only rate.
+What is measured is the recorder, not its sources: a small ring of frames (colour 1280x720 RGB and 16UC1 depth of a
+tabletop scene: a tilted table, boxes, an arm, a wall, the depth camera's invalid band and shadows, range-dependent
+noise) and of tactile/hand/arm samples is rendered BEFORE the timed run. During it the sources only wait for each
+sample's due time (all streams start at one shared instant: their wake-ups coincide, the worst case) and hand the next
+ring entry over with fresh stamps: device stamp = due time, host stamp = when the read returned. Each stream delivers
+exactly round(duration x rate) samples, never skipping one, then ends like a finished replay; the recorder stops when
+every stream has ended. The sources' own CPU time (thread time outside their waits) is reported separately.
+
+Goals (issue 2): 0 drops, <= 1 core of CPU for the recorder process (process CPU time / wall time over the run),
+worst stamp skew <= 5 ms (as `adaptac_collect.contract.summary.summarize` computes it from the episode); MB per
+minute reported. Also the simulated rig's real-time factor (physics + 30 Hz camera) and its physics-only rate.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import platform
 import sys
 import tempfile
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from adaptac_collect import clock  # noqa: E402
 from adaptac_collect.contract import schema  # noqa: E402
-from adaptac_collect.devices.synthetic import SyntheticRigConfig  # noqa: E402
 from adaptac_collect.contract.reader import Episode  # noqa: E402
-from adaptac_collect.session.recorder import Recorder  # noqa: E402
-from adaptac_collect.session.rigs import build_synthetic_rig, new_episode_info  # noqa: E402
+from adaptac_collect.contract.summary import summarize  # noqa: E402
+from adaptac_collect.devices.base import (  # noqa: E402
+    Arm,
+    ArmState,
+    Camera,
+    CameraIntrinsics,
+    DeviceDisconnected,
+    DeviceTimeout,
+    Hand,
+    HandState,
+    RGBDFrame,
+    TactileFrame,
+    TactileSensor,
+)
+from adaptac_collect.devices.rig import Rig, RigDevices, finish_rig  # noqa: E402
+from adaptac_collect.session.recorder import Recorder, RecorderConfig  # noqa: E402
+from adaptac_collect.session.rigs import new_episode_info  # noqa: E402
+from retarget.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD  # noqa: E402
 
-SENSOR_TOPICS = ("/camera/main/color", "/camera/main/depth", schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE,
-                 schema.TOPIC_ARM_STATE)
+GOAL_DROPS = 0
+GOAL_CORES = 1.0
+GOAL_SKEW_MS = 5.0
+HAND_JOINTS = tuple(str(i) for i in range(16))
 
 
-def bench_recorder(seconds: float, out_dir: Path) -> dict:
-    rig = build_synthetic_rig(SyntheticRigConfig())
+@dataclass(frozen=True)
+class ReplayConfig:
+    duration_s: float = 60.0
+    width: int = 1280
+    height: int = 720
+    camera_hz: float = 30.0
+    tactile_hz: float = 100.0
+    hand_hz: float = 100.0
+    arm_hz: float = 100.0
+    ring_frames: int = 8  # distinct camera frames cycled through (the encoder sees changing content)
+    ring_samples: int = 100  # distinct tactile/hand/arm samples cycled through (1 s at 100 Hz)
+    seed: int = 0
+
+    def expected(self, rate_hz: float) -> int:
+        """Samples a stream at `rate_hz` delivers over the duration: sample i is due at start + i / rate."""
+        return max(1, int(round(self.duration_s * rate_hz)))
+
+
+# ---- pre-rendered content ------------------------------------------------------------------------------------------
+def render_frames(config: ReplayConfig) -> tuple[list[np.ndarray], list[np.ndarray], CameraIntrinsics]:
+    """A ring of RGB-D frames of a tabletop seen from a camera tilted down by 55 degrees, objects moving a little."""
+    w, h = config.width, config.height
+    f = 0.9 * w
+    intrinsics = CameraIntrinsics(w, h, f, f, w / 2, h / 2)
+    rng = np.random.default_rng(config.seed)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    tilt = np.deg2rad(55.0)
+    denom = np.sin(tilt) * (v - h / 2) / f + np.cos(tilt)
+    table = np.where(denom > 0.05, 500.0 / np.maximum(denom, 1e-3), np.inf)  # mm, a plane 0.5 m from the camera
+    wall_mm = 1700.0
+    on_table = table < 1250.0  # the table's far edge; behind it the wall
+    base_depth = np.where(on_table, table, wall_mm + 0.02 * (u - w / 2))
+    # Colour: wood-like table with low-frequency grain and lighting fall-off, a grey wall with a poster.
+    grain = 0.5 + 0.25 * np.sin(u / (w / 55.0) + 3 * np.sin(v / (h / 9.0))) + 0.1 * np.sin(u / (w / 310.0))
+    light = 1.0 - 0.35 * ((u - 0.45 * w) ** 2 + (v - 0.6 * h) ** 2) / (w * w)
+    table_rgb = np.stack([150 + 60 * grain, 105 + 45 * grain, 70 + 25 * grain], -1) * light[..., None]
+    wall_rgb = np.stack([np.full_like(u, 175), np.full_like(u, 178), np.full_like(u, 182)], -1) * light[..., None]
+    base_rgb = np.where(on_table[..., None], table_rgb, wall_rgb)
+    poster = (np.abs(u - 0.72 * w) < 0.08 * w) & (v < 0.22 * h) & ~on_table
+    base_rgb[poster] = np.stack([40 + 180 * (np.sin(u[poster] / 6.0) > 0), 60 + 0 * u[poster], 140 + 0 * u[poster]], -1)
+    boxes = [  # (centre u, centre v, half width, half height, height above table mm, colour)
+        (0.35, 0.62, 0.08, 0.10, 90.0, (200, 40, 35)),
+        (0.60, 0.55, 0.05, 0.12, 140.0, (40, 120, 200)),
+        (0.75, 0.72, 0.06, 0.06, 60.0, (230, 200, 40)),
+    ]
+    colors, depths = [], []
+    for k in range(config.ring_frames):
+        shift = 3.0 * k * w / 1280  # a few pixels per frame, like objects being pushed
+        depth = base_depth.copy()
+        rgb = base_rgb.copy()
+        for cu, cv, hw, hh, height_mm, colour in boxes:
+            uu, vv = cu * w + shift, cv * h
+            inside = (np.abs(u - uu) < hw * w) & (np.abs(v - vv) < hh * h)
+            depth[inside] = table[inside] - height_mm * np.cos(tilt)
+            shade = 0.85 + 0.15 * (v[inside] - (vv - hh * h)) / (2 * hh * h)
+            rgb[inside] = np.array(colour, np.float32) * shade[:, None]
+            shadow = (u - uu >= hw * w) & (u - uu < hw * w + 0.006 * w) & (np.abs(v - vv) < hh * h)
+            depth[shadow] = 0  # the projector's shadow beside each box: no depth there
+        # The robot arm/hand coming in from the bottom right: a long ellipse, closer to the camera.
+        au, av = 0.85 * w - 4.0 * k * w / 1280, 0.92 * h - 2.0 * k * h / 720
+        arm = ((u - au) / (0.07 * w)) ** 2 + ((v - av) / (0.2 * h)) ** 2 < 1.0
+        depth[arm] = 420.0 + 0.05 * (v[arm] - av)
+        rgb[arm] = np.array([70, 72, 78], np.float32) + 40 * (np.sin(v[arm] / 9.0) > 0)[:, None]
+        noise_mm = rng.normal(0.0, 1.0, depth.shape) * np.clip(depth, 0, 4000) * 1e-3  # ~0.1 % of range
+        depth_mm = np.where(depth > 0, depth + noise_mm, 0)
+        depth_mm[:, : int(0.03 * w)] = 0  # the stereo camera's invalid band on the left
+        depths.append(np.clip(np.rint(depth_mm), 0, 65535).astype(np.uint16))
+        colour_noise = rng.normal(0.0, 2.0, rgb.shape)
+        colors.append(np.ascontiguousarray(np.clip(rgb + colour_noise, 0, 255).astype(np.uint8)))
+    return colors, depths, intrinsics
+
+
+def render_tactile(config: ReplayConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(config.seed + 1)
+    ring = []
+    for i in range(config.ring_samples):
+        phase = 2 * np.pi * i / config.ring_samples
+        contact = np.clip(np.sin(phase + np.linspace(0, np.pi, NUM_PADS)), 0, None)  # pads touching in turn
+        forces = rng.normal(0, 0.05, (NUM_PADS, TAXELS_PER_PAD, FORCE_AXES))
+        forces[..., 2] += 2.0 * contact[:, None] * np.exp(-np.linspace(-1, 1, TAXELS_PER_PAD) ** 2)[None, :]
+        ring.append((forces.astype(np.float32), np.ones(NUM_PADS, bool)))
+    return ring
+
+
+def render_hand(config: ReplayConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    ring = []
+    for i in range(config.ring_samples):
+        phase = 2 * np.pi * i / config.ring_samples
+        q = 0.6 + 0.5 * np.sin(phase + np.arange(16) * 0.3)
+        ring.append((q, 0.5 * np.cos(phase + np.arange(16) * 0.3), 0.05 * np.sin(phase + np.arange(16))))
+    return ring
+
+
+def render_arm(config: ReplayConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    ring = []
+    for i in range(config.ring_samples):
+        phase = 2 * np.pi * i / config.ring_samples
+        half = 0.5 * 0.2 * np.sin(phase)  # a small yaw about z
+        pose = np.array([0.5 + 0.05 * np.cos(phase), 0.05 * np.sin(phase), 0.3, np.cos(half), 0.0, 0.0, np.sin(half)])
+        joints = np.array([0.0, -0.7, 0.0, 1.6, 0.0, 0.8, 0.0]) + 0.05 * np.sin(phase + np.arange(7))
+        wrench = np.array([0.2 * np.sin(phase), 0.1, -1.5, 0.0, 0.01, 0.0])
+        ring.append((pose, joints, wrench))
+    return ring
+
+
+# ---- replay sources ------------------------------------------------------------------------------------------------
+class ReplayClock:
+    """The shared start of every stream: set once, `lead_s` after the first device starts."""
+
+    def __init__(self, lead_s: float = 0.05):
+        self.lead_ns = int(lead_s * 1e9)
+        self.start_ns: int | None = None
+        self._lock = threading.Lock()
+
+    def start(self) -> None:
+        with self._lock:
+            if self.start_ns is None:
+                self.start_ns = clock.now_ns() + self.lead_ns
+
+
+class _ReplaySource:
+    """Sample i is due at start + i / rate; `_next` waits for it (like a driver waiting on hardware) and returns
+    (i, due_ns, host_ns). Never skips a sample; ends with DeviceDisconnected after `count` samples."""
+
+    def __init__(self, name: str, rate_hz: float, count: int, replay_clock: ReplayClock):
+        self.name = name
+        self.rate_hz = rate_hz
+        self.count = count
+        self.index = 0
+        self.dropped = 0
+        self.cpu_ns = 0  # this source's own thread time outside its waits
+        self._clock = replay_clock
+        self._closed = threading.Event()
+
+    def start(self) -> None:
+        self._clock.start()
+
+    def close(self) -> None:
+        self._closed.set()
+
+    def _next(self, timeout_s: float) -> tuple[int, int, int]:
+        t0 = time.thread_time_ns()
+        if self._closed.is_set():
+            raise DeviceDisconnected(f"{self.name} is closed")
+        if self.index >= self.count:
+            raise DeviceDisconnected(f"{self.name}: replay finished after {self.count} samples")
+        if self._clock.start_ns is None:
+            self.start()
+        due = self._clock.start_ns + round(self.index * 1e9 / self.rate_hz)
+        delay = (due - clock.now_ns()) / 1e9
+        self.cpu_ns += time.thread_time_ns() - t0
+        if delay > timeout_s:
+            self._closed.wait(timeout_s)
+            raise DeviceTimeout(f"{self.name}: no sample within {timeout_s} s")
+        if delay > 0 and self._closed.wait(delay):
+            raise DeviceDisconnected(f"{self.name} is closed")
+        host = clock.now_ns()
+        i = self.index
+        self.index += 1
+        return i, due, host
+
+    def _account(self, t1: int) -> None:
+        self.cpu_ns += time.thread_time_ns() - t1
+
+
+class ReplayCamera(_ReplaySource, Camera):
+    def __init__(self, colors, depths, intrinsics: CameraIntrinsics, rate_hz, count, replay_clock):
+        super().__init__("replay camera main", rate_hz, count, replay_clock)
+        self._colors, self._depths, self._intrinsics = colors, depths, intrinsics
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intrinsics
+
+    def read(self, timeout_s: float) -> RGBDFrame:
+        i, due, host = self._next(timeout_s)
+        t1 = time.thread_time_ns()
+        k = i % len(self._colors)
+        frame = RGBDFrame(self._colors[k], self._depths[k], host, due, i)
+        self._account(t1)
+        return frame
+
+
+class ReplayTactile(_ReplaySource, TactileSensor):
+    def __init__(self, ring, rate_hz, count, replay_clock):
+        super().__init__("replay tactile", rate_hz, count, replay_clock)
+        self._ring = ring
+
+    def read(self, timeout_s: float) -> TactileFrame:
+        i, due, host = self._next(timeout_s)
+        t1 = time.thread_time_ns()
+        forces, valid = self._ring[i % len(self._ring)]
+        frame = TactileFrame(forces, valid, host, due)
+        self._account(t1)
+        return frame
+
+
+class ReplayHand(_ReplaySource, Hand):
+    def __init__(self, ring, rate_hz, count, replay_clock):
+        super().__init__("replay hand", rate_hz, count, replay_clock)
+        self._ring = ring
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return HAND_JOINTS
+
+    def read_state(self, timeout_s: float) -> HandState:
+        i, due, host = self._next(timeout_s)
+        t1 = time.thread_time_ns()
+        q, dq, effort = self._ring[i % len(self._ring)]
+        state = HandState(q, dq, effort, host, due)
+        self._account(t1)
+        return state
+
+    def command(self, joint_positions: np.ndarray) -> None:
+        return None
+
+
+class ReplayArm(_ReplaySource, Arm):
+    def __init__(self, ring, rate_hz, count, replay_clock):
+        super().__init__("replay arm", rate_hz, count, replay_clock)
+        self._ring = ring
+
+    def read_state(self, timeout_s: float) -> ArmState:
+        i, due, host = self._next(timeout_s)
+        t1 = time.thread_time_ns()
+        pose, joints, wrench = self._ring[i % len(self._ring)]
+        state = ArmState(pose, joints, wrench, host, due)
+        self._account(t1)
+        return state
+
+    def command_tcp(self, tcp_pose: np.ndarray) -> None:
+        return None
+
+
+def build_replay_rig(config: ReplayConfig) -> tuple[Rig, dict[str, int], dict[str, float]]:
+    """The rig of replay sources, the samples each sensor stream will deliver and its configured rate."""
+    colors, depths, intrinsics = render_frames(config)
+    replay_clock = ReplayClock()
+    n_cam, n_tac, n_hand, n_arm = (config.expected(r) for r in (config.camera_hz, config.tactile_hz, config.hand_hz,
+                                                                 config.arm_hz))
+    devices = RigDevices(
+        cameras={"main": ReplayCamera(colors, depths, intrinsics, config.camera_hz, n_cam, replay_clock)},
+        tactile=ReplayTactile(render_tactile(config), config.tactile_hz, n_tac, replay_clock),
+        hand=ReplayHand(render_hand(config), config.hand_hz, n_hand, replay_clock),
+        arm=ReplayArm(render_arm(config), config.arm_hz, n_arm, replay_clock),
+    )
+    rig = finish_rig(Rig(name="benchmark-replay", devices=devices, robot={"hand": "replay", "arm": "replay"}))
+    color, depth = schema.camera_color_topic("main"), schema.camera_depth_topic("main")
+    expected = {color: n_cam, depth: n_cam, schema.TOPIC_TACTILE: n_tac, schema.TOPIC_HAND_STATE: n_hand,
+                schema.TOPIC_ARM_STATE: n_arm}
+    rates = {color: config.camera_hz, depth: config.camera_hz, schema.TOPIC_TACTILE: config.tactile_hz,
+             schema.TOPIC_HAND_STATE: config.hand_hz, schema.TOPIC_ARM_STATE: config.arm_hz}
+    return rig, expected, rates
+
+
+# ---- the benchmark -------------------------------------------------------------------------------------------------
+def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: RecorderConfig = RecorderConfig()) -> dict:
+    render0 = time.monotonic()
+    rig, expected, rates = build_replay_rig(config)
+    render_s = time.monotonic() - render0
     info = new_episode_info("benchmark", "benchmark", rig)
-    recorder = Recorder(out_dir / "bench.mcap", info, rig.devices, None, calibration=rig.calibration,
-                        robot=rig.robot, static_transforms=rig.static_transforms)
+    recorder = Recorder(out_dir / "bench.mcap", info, rig.devices, None, config=recorder_config,
+                        calibration=rig.calibration, robot=rig.robot, static_transforms=rig.static_transforms)
+    # The streams end themselves after their samples; the deadline is only a guard.
+    guard_s = config.duration_s + max(30.0, config.duration_s)
     cpu0, wall0 = time.process_time(), time.monotonic()
-    path = recorder.run(seconds)
+    path = recorder.run(guard_s, progress_interval_s=0.02)
     cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
-    size_mb = path.stat().st_size / 1e6
+    source_cpu_s = sum(d.cpu_ns for d in rig.devices.all()) / 1e9
+    size_bytes = path.stat().st_size
     with Episode(path) as episode:
-        topics = episode.topics()
+        summary = summarize(episode)
         stats = list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message
-        drops = sum(s.dropped + s.device_dropped for s in stats.streams)
         realtime = (episode.end_record or {}).get("realtime_device_loops", "unknown")
-        latency = {t: [] for t in SENSOR_TOPICS}
-        for sample in episode.messages(list(SENSOR_TOPICS), decode=False):
-            latency[sample.topic].append(sample.log_time_ns - sample.publish_time_ns)
-    worst = {t: max(v) / 1e6 for t, v in latency.items()}
-    p99 = {t: float(np.percentile(v, 99)) / 1e6 for t, v in latency.items()}
+    received = {s.topic: s.received for s in stats.streams}
+    dropped = {s.topic: s.dropped + s.device_dropped for s in stats.streams}
+    streams = {}
+    for topic, n in expected.items():
+        t = summary.topics.get(topic)
+        streams[topic] = {
+            "expected": n, "received": received.get(topic, 0), "written": t.count if t else 0,
+            "dropped": dropped.get(topic, 0), "target_hz": rates[topic], "rate_hz": t.rate_hz if t else 0.0,
+            "max_skew_ms": t.stamp_skew_max_ms if t else 0.0,
+        }
+    cores = cpu / wall if wall > 0 else 0.0
+    worst_skew = summary.inter_stream_skew_ms
+    drops = summary.total_dropped
     return {
-        "seconds": wall, "cpu_cores": cpu / wall, "drops": drops, "mb_per_min": size_mb / wall * 60,
-        "size_mb": size_mb, "realtime": realtime, "counts": {t: topics[t].count for t in SENSOR_TOPICS},
-        "rates": {t: topics[t].rate_hz for t in SENSOR_TOPICS},
-        "worst_skew_ms": max(worst.values()), "worst_by_topic": worst, "p99_by_topic": p99,
+        "duration_s": config.duration_s, "width": config.width, "height": config.height,
+        "ring_frames": config.ring_frames, "render_s": render_s,
+        "wall_s": wall, "cpu_s": cpu, "cpu_cores": cores, "source_cpu_s": source_cpu_s,
+        "source_cores": source_cpu_s / wall if wall > 0 else 0.0,
+        "drops": drops, "worst_skew_ms": worst_skew,
+        "size_bytes": size_bytes, "size_mb": size_bytes / 1e6,
+        "bytes_per_min": size_bytes / config.duration_s * 60, "mb_per_min": size_bytes / 1e6 / config.duration_s * 60,
+        "realtime": realtime, "streams": streams,
+        "goals": {
+            "drops": {"value": drops, "goal": f"== {GOAL_DROPS}", "pass": drops == GOAL_DROPS},
+            "cpu_cores": {"value": cores, "goal": f"<= {GOAL_CORES}", "pass": cores <= GOAL_CORES},
+            "worst_skew_ms": {"value": worst_skew, "goal": f"<= {GOAL_SKEW_MS}", "pass": worst_skew <= GOAL_SKEW_MS},
+        },
     }
 
 
@@ -83,31 +393,74 @@ def bench_sim(seconds: float) -> dict:
     return results
 
 
-def main() -> None:
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def format_table(r: dict) -> str:
+    lines = [
+        f"recorder, replayed {r['width']}x{r['height']} RGB-D 30 Hz + tactile/hand/arm 100 Hz: "
+        f"{r['duration_s']:.1f} s of samples, recorded in {r['wall_s']:.2f} s wall "
+        f"(ring of {r['ring_frames']} frames pre-rendered in {r['render_s']:.1f} s, not timed)",
+        f"{'metric':36s} {'value':>12s} {'goal':>10s} {'result':>7s}",
+    ]
+    g = r["goals"]
+    verdict = {True: "PASS", False: "FAIL"}
+    lines.append(f"{'drops':36s} {r['drops']:12d} {g['drops']['goal']:>10s} {verdict[g['drops']['pass']]:>7s}")
+    lines.append(f"{'recorder process CPU (cores)':36s} {r['cpu_cores']:12.3f} {g['cpu_cores']['goal']:>10s} "
+                 f"{verdict[g['cpu_cores']['pass']]:>7s}")
+    lines.append(f"{'  of which the replayed sources':36s} {r['source_cores']:12.4f}")
+    lines.append(f"{'worst stamp skew (ms)':36s} {r['worst_skew_ms']:12.2f} {g['worst_skew_ms']['goal']:>10s} "
+                 f"{verdict[g['worst_skew_ms']['pass']]:>7s}")
+    lines.append(f"{'MB per minute':36s} {r['mb_per_min']:12.1f} {'report':>10s}")
+    lines.append(f"{'bytes per minute':36s} {r['bytes_per_min']:12.0f} {'report':>10s}")
+    lines.append(f"device loops with SCHED_FIFO priority: {r['realtime']} (denied = no CAP_SYS_NICE: skew then grows)")
+    lines.append("")
+    lines.append(f"{'topic':22s} {'expected':>8s} {'received':>8s} {'written':>8s} {'dropped':>7s} {'target Hz':>9s} "
+                 f"{'rate Hz':>8s} {'max skew ms':>11s}")
+    for topic, s in r["streams"].items():
+        lines.append(f"{topic:22s} {s['expected']:8d} {s['received']:8d} {s['written']:8d} {s['dropped']:7d} "
+                     f"{s['target_hz']:9.1f} {s['rate_hz']:8.2f} {s['max_skew_ms']:11.2f}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--no-sim", action="store_true")
-    args = parser.parse_args()
-    print(f"machine: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, no GPU used; "
-          f"python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
+    parser.add_argument("--duration", "--seconds", dest="duration", type=float, default=60.0,
+                        help="seconds of samples each stream delivers (default 60)")
+    parser.add_argument("--no-sim", action="store_true", help="skip the sim rig's real-time factor")
+    parser.add_argument("--width", type=int, default=1280)
+    parser.add_argument("--height", type=int, default=720)
+    parser.add_argument("--ring", type=int, default=ReplayConfig.ring_frames, help="distinct camera frames replayed")
+    parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    args = parser.parse_args(argv)
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        parser.error("--duration must be a positive number of seconds")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    machine = (f"machine: {os.cpu_count()} cores, {cpu_model()}, no GPU used; python {platform.python_version()}; "
+               f"{time.strftime('%Y-%m-%d %H:%M')}; load average {load:.2f} at start")
+    print(machine, flush=True)
+    config = ReplayConfig(duration_s=args.duration, width=args.width, height=args.height, ring_frames=args.ring)
     with tempfile.TemporaryDirectory() as tmp:
-        r = bench_recorder(args.seconds, Path(tmp))
-    print(f"\nrecorder, synthetic 1280x720 RGB-D 30 Hz + tactile/hand/arm 100 Hz, {r['seconds']:.1f} s")
-    print(f"{'metric':34s} {'value':>12s} {'goal':>10s}")
-    print(f"{'drops':34s} {r['drops']:12d} {'0':>10s}")
-    print(f"{'CPU (cores)':34s} {r['cpu_cores']:12.2f} {'<= 1.0':>10s}")
-    print(f"{'worst inter-stream skew (ms)':34s} {r['worst_skew_ms']:12.2f} {'<= 5':>10s}")
-    print(f"{'MB per minute':34s} {r['mb_per_min']:12.0f} {'report':>10s}")
-    print(f"device loops with SCHED_FIFO priority: {r['realtime']} (denied = no CAP_SYS_NICE: skew then grows)")
-    print(f"\n{'topic':24s} {'count':>7s} {'rate Hz':>8s} {'p99 skew ms':>12s} {'max skew ms':>12s}")
-    for topic in SENSOR_TOPICS:
-        print(f"{topic:24s} {r['counts'][topic]:7d} {r['rates'][topic]:8.2f} {r['p99_by_topic'][topic]:12.2f} "
-              f"{r['worst_by_topic'][topic]:12.2f}")
+        results = bench_recorder(config, Path(tmp))
+    results["machine"] = machine
+    print()
+    print(format_table(results), flush=True)
     if not args.no_sim:
-        s = bench_sim(min(args.seconds, 10.0))
+        s = bench_sim(min(args.duration, 10.0))
+        results["sim"] = s
         print(f"\nsim rig (physics {s['physics_hz']:.0f} Hz, camera 30 Hz 640x480, sensors 100 Hz)")
-        print(f"{'lockstep real-time factor':34s} {s['lockstep_rtf']:12.2f} {'>= 1':>10s}")
-        print(f"{'physics-only real-time factor':34s} {s['physics_only_rtf']:12.2f}")
+        print(f"{'lockstep real-time factor':36s} {s['lockstep_rtf']:12.2f} {'>= 1':>10s}")
+        print(f"{'physics-only real-time factor':36s} {s['physics_only_rtf']:12.2f}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2))
+    return results
 
 
 if __name__ == "__main__":
