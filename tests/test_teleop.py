@@ -265,11 +265,14 @@ def tracker_config() -> TrackerConfig:
 
 
 def make_source(frames: int, pace: bool, buffer_frames: int = 64):
+    from adaptac_collect import clock
     from retarget.trackers import MediaPipeHandTracker, VideoSource
 
     config = OperatorSourceConfig(buffer_frames=buffer_frames, camera_buffer_frames=buffer_frames, pace_files=pace,
                                   max_frames=frames)
-    return TrackedOperatorSource(VideoSource(VIDEO), MediaPipeHandTracker(tracker_config()), config)
+    # stamps on the process clock, as the CLI builds them
+    return TrackedOperatorSource(VideoSource(VIDEO, clock_ns=clock.now_ns),
+                                 MediaPipeHandTracker(tracker_config(), clock_ns=clock.now_ns), config)
 
 
 def read_all(source, timeout_s: float = 2.0) -> list:

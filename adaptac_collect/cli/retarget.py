@@ -61,15 +61,17 @@ def _teleop_config(data: dict, side: str | None, method: str | None, model_path:
 
 
 def _open_video(source):
+    from adaptac_collect.clock import now_ns
     from retarget.trackers import VideoSource
 
-    return VideoSource(source)
+    return VideoSource(source, clock_ns=now_ns)  # camera frames stamped on the process clock
 
 
 def _make_tracker(config):
+    from adaptac_collect.clock import now_ns
     from retarget.trackers import make_tracker
 
-    return make_tracker(config.tracker)
+    return make_tracker(config.tracker, clock_ns=now_ns)
 
 
 # ---- teleop -------------------------------------------------------------------------------------------------------

@@ -10,13 +10,15 @@ no clock of its own).
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from adaptac_collect.errors import AdaptacError
 
+from retarget.camera import CameraIntrinsics  # re-exported: defined in the robot-description layer
 from retarget.tactile_layout import FORCE_AXES, NUM_PADS, TAXELS_PER_PAD
+from retarget.trackers.types import OperatorHandFrame  # re-exported: what the trackers produce
 
 
 class DeviceError(AdaptacError, RuntimeError):
@@ -29,22 +31,6 @@ class DeviceDisconnected(DeviceError):
 
 class DeviceTimeout(DeviceError):
     """No sample arrived within the timeout; the device may still recover."""
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    distortion_model: str = "plumb_bob"
-    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    depth_scale_m: float = 0.001  # metres per depth unit (depth images are uint16 millimetres)
-
-    def matrix(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
 @dataclass
@@ -84,21 +70,6 @@ class ArmState:
     external_wrench: np.ndarray  # (6,) fx, fy, fz (N), tx, ty, tz (N m) in the base frame
     host_time_ns: int
     device_time_ns: int
-
-
-@dataclass
-class OperatorHandFrame:
-    """One tracker output: the operator's hand in the MANO wrist frame plus its pose in the camera frame."""
-
-    keypoints_3d: np.ndarray  # (21, 3) metres, MANO wrist frame (MediaPipe landmark order)
-    keypoints_2d: np.ndarray  # (21, 2) pixels in the tracking image
-    handedness: str  # "right" | "left" | "" when not tracked
-    score: float
-    wrist_pose_camera: np.ndarray  # (4, 4) wrist frame in the camera frame
-    tracked: bool
-    host_time_ns: int
-    device_time_ns: int
-    image: np.ndarray | None = field(default=None, repr=False)  # the frame it was tracked on, if kept
 
 
 class Device(abc.ABC):

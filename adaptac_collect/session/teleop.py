@@ -564,7 +564,7 @@ def retarget_video(video, episode_path, config: TeleopConfig | None = None, *, t
     model = LeapHandModel(side)
     names = tuple(model.joint_names)
     owns_tracker = tracker is None
-    tracker = tracker or make_tracker(config.tracker)
+    tracker = tracker or make_tracker(config.tracker, clock_ns=clock.now_ns)
     camera_intrinsics = intrinsics or default_intrinsics(video.width, video.height, config.tracker.wrist_pose)
     base_from_camera = np.asarray(config.wrist_to_arm.base_from_camera, dtype=np.float64)
     info = new_episode_info(task, operator, Rig(OFFLINE_RIG_NAME, RigDevices(), hand_side=side))

@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import abc
 import math
+import time
 
 import cv2
 import numpy as np
 
-from adaptac_collect.clock import now_ns
-from adaptac_collect.devices.base import CameraIntrinsics, OperatorHandFrame
+from retarget.camera import CameraIntrinsics
+from retarget.trackers.types import ClockNs, OperatorHandFrame
 from retarget.config import NUM_KEYPOINTS, WRIST, TrackerConfig, WristPoseConfig
 from retarget.mano_frame import to_mano_frame
 
 # wrist-pose estimation methods (reported by `estimate_wrist_pose`)
 POSE_FROM_DEPTH = "depth"
 POSE_FROM_PNP = "pnp"
+
+# The clock a tracker stamps `host_time_ns` with unless it is given one. Recording passes the process clock
+# (`adaptac_collect.clock.now_ns`) so that operator frames share the time base of every other device.
+DEFAULT_CLOCK_NS: ClockNs = time.time_ns
 
 
 def check_image(image_rgb) -> np.ndarray:
@@ -85,7 +90,11 @@ def estimate_wrist_pose(
 
 
 def nan_frame(
-    timestamp_ns: int, handedness: str = "", score: float = 0.0, image: np.ndarray | None = None
+    timestamp_ns: int,
+    handedness: str = "",
+    score: float = 0.0,
+    image: np.ndarray | None = None,
+    clock_ns: ClockNs = DEFAULT_CLOCK_NS,
 ) -> OperatorHandFrame:
     """An untracked frame: NaN keypoints and pose, so nothing downstream can use them by accident."""
     return OperatorHandFrame(
@@ -95,7 +104,7 @@ def nan_frame(
         score=float(score),
         wrist_pose_camera=np.full((4, 4), np.nan),
         tracked=False,
-        host_time_ns=now_ns(),
+        host_time_ns=int(clock_ns()),
         device_time_ns=int(timestamp_ns),
         image=image,
     )
@@ -111,15 +120,16 @@ def tracked_frame(
     config: TrackerConfig,
     depth: np.ndarray | None,
     intrinsics: CameraIntrinsics | None,
+    clock_ns: ClockNs = DEFAULT_CLOCK_NS,
 ) -> OperatorHandFrame:
     """Build a tracked frame from metric 3D landmarks (camera-aligned) and pixel keypoints; NaN -> untracked."""
     image = image_rgb if config.keep_image else None
     if not (np.all(np.isfinite(landmarks_3d)) and np.all(np.isfinite(keypoints_2d))):
-        return nan_frame(timestamp_ns, handedness, score, image)
+        return nan_frame(timestamp_ns, handedness, score, image, clock_ns)
     try:
         keypoints_mano, rotation = to_mano_frame(landmarks_3d, config.side)
     except ValueError:  # degenerate palm
-        return nan_frame(timestamp_ns, handedness, score, image)
+        return nan_frame(timestamp_ns, handedness, score, image, clock_ns)
     h, w = image_rgb.shape[:2]
     try:
         pose, _ = estimate_wrist_pose(
@@ -135,7 +145,7 @@ def tracked_frame(
         score=float(score),
         wrist_pose_camera=pose,
         tracked=True,
-        host_time_ns=now_ns(),
+        host_time_ns=int(clock_ns()),
         device_time_ns=int(timestamp_ns),
         image=image,
     )
@@ -145,6 +155,7 @@ class HandTracker(abc.ABC):
     """Image (+ optional depth) -> `OperatorHandFrame` for the configured hand side."""
 
     side: str
+    clock_ns: ClockNs  # stamps `host_time_ns`; backends take it as a constructor argument (`DEFAULT_CLOCK_NS`)
 
     @abc.abstractmethod
     def track(

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from adaptac_collect.devices.base import CameraIntrinsics, OperatorHandFrame
+from retarget.camera import CameraIntrinsics
 from retarget.config import WRIST, TrackerConfig
 from retarget.mano_frame import to_mano_frame
-from retarget.trackers.base import HandTracker, check_image, nan_frame, tracked_frame
+from retarget.trackers.base import DEFAULT_CLOCK_NS, HandTracker, check_image, nan_frame, tracked_frame
 from retarget.trackers.mediapipe_tracker import MediaPipeHandTracker
+from retarget.trackers.types import ClockNs, OperatorHandFrame
 
 HAMER_INSTALL_HINT = (
     "the HaMeR tracker backend needs the `hamer` package, which is not installed. Install the `hamer` extra "
@@ -37,9 +38,11 @@ def _import_hamer():
 
 
 class HamerHandTracker(HandTracker):
-    def __init__(self, config: TrackerConfig | None = None, box_tracker: MediaPipeHandTracker | None = None):
+    def __init__(self, config: TrackerConfig | None = None, box_tracker: MediaPipeHandTracker | None = None,
+                 clock_ns: ClockNs | None = None):
         self.config = config or TrackerConfig(backend="hamer")
         self.side = self.config.side
+        self.clock_ns = clock_ns or DEFAULT_CLOCK_NS
         (self._torch, self._dataset_cls, default_checkpoint, load_hamer, self._recursive_to, self._cam_crop_to_full) = (
             _import_hamer()
         )
@@ -49,7 +52,7 @@ class HamerHandTracker(HandTracker):
         wants_cuda = hcfg.device.startswith("cuda")
         self._device = self._torch.device(hcfg.device if wants_cuda and self._torch.cuda.is_available() else "cpu")
         self._model = self._model.to(self._device).eval()
-        self._boxes = box_tracker or MediaPipeHandTracker(self.config)
+        self._boxes = box_tracker or MediaPipeHandTracker(self.config, self.clock_ns)
 
     def _hand_box(self, keypoints_2d: np.ndarray, width: int, height: int) -> np.ndarray:
         lo, hi = keypoints_2d.min(axis=0), keypoints_2d.max(axis=0)
@@ -70,8 +73,8 @@ class HamerHandTracker(HandTracker):
         keep = image_rgb if self.config.keep_image else None
         if best is None:
             if other is not None:
-                return nan_frame(timestamp_ns, other.handedness, other.score, keep)
-            return nan_frame(timestamp_ns, image=keep)
+                return nan_frame(timestamp_ns, other.handedness, other.score, keep, self.clock_ns)
+            return nan_frame(timestamp_ns, image=keep, clock_ns=self.clock_ns)
         h, w = image_rgb.shape[:2]
         box = self._hand_box(best.keypoints_2d, w, h)
         is_right = 1 if self.side == "right" else 0
@@ -107,7 +110,8 @@ class HamerHandTracker(HandTracker):
             axis=1,
         )  # fmt: skip
         frame = tracked_frame(
-            keypoints, pixels, best.handedness, best.score, timestamp_ns, image_rgb, self.config, depth, intrinsics
+            keypoints, pixels, best.handedness, best.score, timestamp_ns, image_rgb, self.config, depth, intrinsics,
+            self.clock_ns,
         )
         if frame.tracked and (depth is None or intrinsics is None):
             # HaMeR's own translation is usually better than PnP on its own re-projection; rescale it from

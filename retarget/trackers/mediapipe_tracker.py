@@ -9,14 +9,15 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptac_collect.devices.base import CameraIntrinsics, OperatorHandFrame
+from retarget.camera import CameraIntrinsics
 from retarget.config import (
     HAND_LANDMARKER_DEFAULT_PATH,
     HAND_LANDMARKER_ENV_VAR,
     HAND_LANDMARKER_URL,
     TrackerConfig,
 )
-from retarget.trackers.base import HandTracker, check_image, nan_frame, tracked_frame
+from retarget.trackers.base import DEFAULT_CLOCK_NS, HandTracker, check_image, nan_frame, tracked_frame
+from retarget.trackers.types import ClockNs, OperatorHandFrame
 
 _NS_PER_MS = 1_000_000
 
@@ -49,9 +50,12 @@ class HandDetection:
 
 
 class MediaPipeHandTracker(HandTracker):
-    def __init__(self, config: TrackerConfig | None = None):
+    """`clock_ns` stamps each frame's `host_time_ns` (recording passes the process clock)."""
+
+    def __init__(self, config: TrackerConfig | None = None, clock_ns: ClockNs | None = None):
         self.config = config or TrackerConfig()
         self.side = self.config.side
+        self.clock_ns = clock_ns or DEFAULT_CLOCK_NS
         mp_cfg = self.config.mediapipe
         self.model_path = resolve_hand_landmarker_model(mp_cfg.model_path)
         import mediapipe as mp
@@ -124,11 +128,11 @@ class MediaPipeHandTracker(HandTracker):
         keep = image_rgb if self.config.keep_image else None
         if best is None:
             if other is not None:  # only the wrong hand is visible: untracked, marked with the side seen
-                return nan_frame(timestamp_ns, other.handedness, other.score, keep)
-            return nan_frame(timestamp_ns, image=keep)
+                return nan_frame(timestamp_ns, other.handedness, other.score, keep, self.clock_ns)
+            return nan_frame(timestamp_ns, image=keep, clock_ns=self.clock_ns)
         return tracked_frame(
             best.world_landmarks, best.keypoints_2d, best.handedness, best.score, timestamp_ns, image_rgb,
-            self.config, depth, intrinsics,
+            self.config, depth, intrinsics, self.clock_ns,
         )  # fmt: skip
 
     def close(self) -> None:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
-
-from adaptac_collect.clock import now_ns
 
 _NS_PER_S = 1_000_000_000
 
@@ -16,7 +16,7 @@ _NS_PER_S = 1_000_000_000
 @dataclass
 class VideoFrame:
     index: int
-    timestamp_ns: int  # files: index / fps (from 0); cameras: process clock at capture
+    timestamp_ns: int  # files: index / fps (from 0); cameras: the source's `clock_ns` at capture
     rgb: np.ndarray  # (H, W, 3) uint8
 
 
@@ -24,10 +24,14 @@ class VideoSource:
     """Open a video file (path) or a camera (integer id); iterate `VideoFrame`s.
 
     The first frame is decoded at open time, so a file OpenCV cannot decode fails here with its name in the error.
+    `clock_ns` stamps camera frames (default `time.time_ns`; recording passes the process clock
+    `adaptac_collect.clock.now_ns`); file frames are stamped on the file's own timeline.
     """
 
-    def __init__(self, source: str | int | Path, fps: float | None = None):
+    def __init__(self, source: str | int | Path, fps: float | None = None,
+                 clock_ns: Callable[[], int] | None = None):
         self.source = source
+        self.clock_ns = clock_ns or time.time_ns
         self.is_camera = isinstance(source, int)
         if not self.is_camera:
             path = Path(source)
@@ -63,7 +67,7 @@ class VideoSource:
             ok, bgr = self._cap.read()
             if not ok or bgr is None:
                 return None
-        stamp = now_ns() if self.is_camera else int(round(self._index * _NS_PER_S / self.fps))
+        stamp = int(self.clock_ns()) if self.is_camera else int(round(self._index * _NS_PER_S / self.fps))
         frame = VideoFrame(self._index, stamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         self._index += 1
         return frame
