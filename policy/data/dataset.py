@@ -5,7 +5,7 @@
     loader = DataLoader(dataset, batch_size=16, shuffle=True, num_workers=2, collate_fn=collate)
 
 Episodes are paths, (path, trim) pairs (trim = (start_s, end_s) from the episode start, either may be None), or a
-dataset root, which is resolved through the curation index (``viewer.index.curated_episodes``: success-labelled,
+dataset root, which is resolved through the curation index (``adaptac_collect.contract.curation``: success-labelled,
 not discarded, with trims). Each episode is extracted once into the disk cache (``policy.data.cache``); samples are
 then a few array slices, so training is never bound by depth-to-cloud work.
 
@@ -86,13 +86,8 @@ class BuildReport:
 def resolve_episodes(source, label: str = "success") -> list[tuple[Path, tuple | None]]:
     """Paths, (path, trim) pairs, or a dataset root (through the curation index) -> [(path, trim or None)]."""
     if isinstance(source, (str, os.PathLike)) and Path(source).is_dir():
-        try:
-            from viewer.index import curated_episodes
-        except ImportError as exc:
-            raise DatasetError(
-                f"{source} is a dataset folder, but the curation index (viewer.index) is not available "
-                f"({exc}); pass an explicit list of episode paths instead"
-            ) from exc
+        from adaptac_collect.contract.curation import curated_episodes
+
         episodes = curated_episodes(Path(source), label=label)
         if not episodes:
             raise DatasetError(
