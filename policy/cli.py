@@ -5,18 +5,9 @@
 
 from __future__ import annotations
 
-import math
-import signal
-import sys
-import threading
 from pathlib import Path
 
-EXIT_FAILED = 1
-
-
-def _fail(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return EXIT_FAILED
+from adaptac_collect.cli.common import add_session_arguments, add_set_argument, fail as _fail
 
 
 # ---- train ---------------------------------------------------------------------------------------------------------
@@ -55,155 +46,139 @@ def cmd_pretrain_tactile(args) -> int:
 
 
 # ---- run-policy ----------------------------------------------------------------------------------------------------
-def _build_rig(args, hand_side: str, rollout: int):
-    """-> (Rig, RecorderConfig). The sim rig gets the policy's hand side and seed ``sim.seed + rollout`` (the seed
-    draws the object jitter, so repeated rollouts see different placements where jitter is configured)."""
-    import dataclasses
+def _rig_config(args, hand_side: str):
+    """-> RecordConfig of the sim rig (the policy's hand side) from --config / --set."""
+    from adaptac_collect.session.record_config import load_record_config
 
-    from adaptac_collect import config_io
+    return load_record_config(args.config, args.set).with_hand(hand_side)
+
+
+def _rollout_setup(args, policy, config, rollout: int, lockstep: bool, results: list):
+    """One rollout's rig, taps, controller and lift check (results[rollout] gets the check's outcome)."""
+    from adaptac_collect.errors import UsageError
     from adaptac_collect.session import rigs
-    from adaptac_collect.session.record_config import RecordConfig
-    from adaptac_collect.session.recorder import RecorderConfig
+    from adaptac_collect.session.policy_controller import (
+        LatestSamples,
+        PolicyController,
+        PolicyControllerConfig,
+        tap_devices,
+    )
+    from adaptac_collect.session.runner import EpisodeSetup
 
     if args.rig == "real":
-        return rigs.build_real_rig(args.config), RecorderConfig()
-    data = config_io.load_file(args.config) if args.config else {}
-    data = config_io.apply_overrides(data, args.set or [])
-    config = config_io.from_dict(RecordConfig, data).with_hand(hand_side)
-    sim = dataclasses.replace(config.sim, seed=config.sim.seed + rollout)
-    return rigs.build_sim_rig(sim), config.recorder
-
-
-def _rollout_path(args, rollout: int, info) -> Path:
-    from adaptac_collect.session.rigs import episode_path_for
-
-    if not args.output:
-        return episode_path_for(args.out, args.task, info)
-    path = Path(args.output)
-    if args.rollouts == 1:
-        return path
-    return path.with_name(f"{path.name.removesuffix('.mcap')}_{rollout:03d}.mcap")
-
-
-def _run_rollout(args, policy, rollout: int, stop: threading.Event) -> dict | int:
-    """One closed-loop rollout, recorded as an episode. -> its result dict, or an exit code on failure."""
-    from adaptac_collect.config_io import ConfigError
-    from adaptac_collect.devices.base import DeviceError
-    from adaptac_collect.contract.reader import Episode
-    from adaptac_collect.contract.summary import format_summary, summarize
-    from adaptac_collect.session.policy_controller import LatestSamples, PolicyController, PolicyControllerConfig, tap_devices
-    from adaptac_collect.session.recorder import Recorder
-    from adaptac_collect.session.rigs import new_episode_info
-
-    try:
-        rig, recorder_config = _build_rig(args, policy.hand_side, rollout)
-    except (ConfigError, FileNotFoundError, ValueError, DeviceError) as exc:
-        return _fail(str(exc))
-    monitor = None
+        rig = rigs.build_real_rig(args.config, args.set)
+    else:
+        rig = rigs.build_sim_rig(config.for_episode(rollout).sim)
     try:
         if rig.hand_side != policy.hand_side:
-            raise ValueError(f"the policy drives a {policy.hand_side} hand but the rig has a {rig.hand_side} hand")
+            raise UsageError(f"the policy drives a {policy.hand_side} hand but the rig has a {rig.hand_side} hand")
         cameras = rig.devices.cameras
         camera_name = policy.data_config.camera or (next(iter(cameras)) if len(cameras) == 1 else None)
         if camera_name not in cameras:
-            raise ValueError(f"the policy was trained on camera {policy.data_config.camera!r}; the rig has "
+            raise UsageError(f"the policy was trained on camera {policy.data_config.camera!r}; the rig has "
                              f"{sorted(cameras)}")
         latest = LatestSamples()
         devices = tap_devices(rig.devices, latest)
+        monitor = None
         if rig.name == "sim" and args.lift_check_cm > 0:
             from adaptac_collect.sim.task_check import LiftCheckConfig, LiftMonitor
 
             lift_config = LiftCheckConfig(object_name=args.lift_object, lift_threshold_m=args.lift_check_cm / 100,
                                           hold_s=args.lift_hold_s)
             monitor = LiftMonitor(rig.handle, lift_config)
-    except ValueError as exc:
+    except (ValueError, KeyError) as exc:
         rig.close()
-        return _fail(str(exc))
-    controller = PolicyController(policy, latest, devices.cameras[camera_name], camera_name,
-                                  PolicyControllerConfig(rate_hz=args.rate))
-    info = new_episode_info(args.task, args.operator, rig)
-    path = _rollout_path(args, rollout, info)
-    robot = {**rig.robot, "policy_checkpoint": str(Path(args.checkpoint).resolve()), "policy_variant": policy.name}
-    try:
-        recorder = Recorder(path, info, devices, controller, recorder_config, calibration=rig.calibration,
-                            robot=robot, hand_model_urdf=rig.hand_model_urdf, static_transforms=rig.static_transforms)
-    except Exception as exc:  # noqa: BLE001 - an existing episode, an unwritable folder
-        rig.close()
-        return _fail(str(exc))
-    duration = math.inf if args.duration <= 0 else args.duration
-    if not args.quiet:
-        print(f"running {policy.name} from {args.checkpoint} on the {rig.name} rig at {args.rate:g} Hz, recording "
-              f"{path}" + (f" for {args.duration:g} s" if math.isfinite(duration) else " until Ctrl-C"), flush=True)
-    if monitor is not None:
-        monitor.start()
-    try:
-        episode_path = recorder.run(duration, stop_event=stop)
-    except (RuntimeError, DeviceError, ValueError) as exc:
-        return _fail(str(exc))
-    finally:
-        lift = monitor.stop() if monitor is not None else None
-        rig.close()
-    with Episode(episode_path) as episode:
-        print(format_summary(summarize(episode)))
-    s = controller.stats
-    line = (f"policy: {s.decisions} plans, {s.actions_sent} actions sent, {s.waiting_ticks} ticks waiting for "
-            f"streams, {s.stale_ticks} stale")
-    result: dict = {"episode": str(episode_path), "plans": s.decisions, "actions_sent": s.actions_sent}
+        raise UsageError(str(exc)) from exc
+    controller_config = PolicyControllerConfig(rate_hz=args.rate, replan_every=args.replan_every,
+                                               ensemble=args.ensemble, asynchronous=not lockstep)
+    controller = PolicyController(policy, latest, devices.cameras[camera_name], camera_name, controller_config)
+    result: dict = {"controller": controller}
+    results.append(result)
+
+    def on_end():
+        controller.close()
+        if monitor is not None and monitor._started:
+            result["lift"] = monitor.stop()
+
+    return EpisodeSetup(
+        rig, controller, devices=devices,
+        robot={"policy_checkpoint": str(Path(args.checkpoint).resolve()), "policy_variant": policy.name},
+        after_step=monitor.sample if monitor is not None and lockstep else None,
+        on_start=(lambda: monitor.start(thread=not lockstep)) if monitor is not None else None,
+        on_end=on_end,
+    )
+
+
+def _rollout_report(episode, outcome: dict, monitor_config_cm: float, lift_hold_s: float) -> dict:
+    import numpy as np
+
+    s = outcome["controller"].stats
+    line = (f"policy: {s.decisions} plans ({s.late_plans} late), {s.actions_sent} actions sent, {s.waiting_ticks} "
+            f"ticks waiting for the first plan, {s.starved_ticks} ticks without an action, {s.stale_ticks} stale")
+    result: dict = {"episode": str(episode.path), "plans": s.decisions, "late_plans": s.late_plans,
+                    "actions_sent": s.actions_sent, "starved_ticks": s.starved_ticks, "pacing": episode.pacing,
+                    "real_time_factor": episode.real_time_factor}
     if s.decision_seconds:
-        mean_ms = 1e3 * sum(s.decision_seconds) / len(s.decision_seconds)
-        line += f", plan time mean {mean_ms:.0f} ms"
-        result["plan_ms_mean"] = mean_ms
+        plan_ms = 1e3 * np.asarray(s.decision_seconds)
+        line += f", plan time median {np.median(plan_ms):.0f} ms"
+        result["plan_ms_mean"] = float(plan_ms.mean())
+        result["plan_ms_median"] = float(np.median(plan_ms))
+    periods = s.tick_periods_ms()
+    if len(periods) and episode.pacing == "realtime":
+        result["tick_period_ms_p1_p50_p99"] = [float(np.percentile(periods, q)) for q in (1, 50, 99)]
+        line += f", tick period p99 {np.percentile(periods, 99):.1f} ms"
     if s.attention:
         mean = sum(s.attention) / len(s.attention)
         line += f", attention visual {mean[0]:.2f} / tactile {mean[1]:.2f}"
         result["attention_mean"] = [float(mean[0]), float(mean[1])]
     print(line)
+    lift = outcome.get("lift")
     if lift is not None:
-        print(lift.describe(monitor.config))
+        from adaptac_collect.sim.task_check import LiftCheckConfig
+
+        print(lift.describe(LiftCheckConfig(lift_threshold_m=monitor_config_cm / 100, hold_s=lift_hold_s)))
         result.update(success=lift.success, max_lift_m=lift.max_lift_m, longest_hold_s=lift.longest_hold_s,
                       object=lift.object_name)
-    if s.decisions == 0:
-        return _fail("the policy never acted (no complete observation arrived); check the devices")
     return result
 
 
 def cmd_run_policy(args) -> int:
     import json
 
+    from adaptac_collect.errors import UsageError
+    from adaptac_collect.session.runner import SessionConfig, SessionRunner
     from policy.inference import InferenceConfig, Policy
-    from policy.training.checkpoint import CheckpointError
 
     if args.rollouts < 1:
-        return _fail(f"--rollouts must be >= 1, got {args.rollouts}")
+        raise UsageError(f"--rollouts must be >= 1, got {args.rollouts}")
     if args.rollouts > 1 and args.rig != "sim":
         # Nothing resets a real scene between rollouts: the next one would start wherever the last one left it.
-        return _fail("--rollouts > 1 needs the sim rig; on the real rig reset the scene and run one rollout at a time")
+        raise UsageError("--rollouts > 1 needs the sim rig; on the real rig reset the scene and run one rollout at "
+                         "a time")
+    if args.rig == "real" and args.pacing == "lockstep":
+        raise UsageError("lockstep pacing needs the sim rig; the real rig runs in real time")
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
-    try:
-        inference = InferenceConfig(replan_every=args.replan_every, ensemble=args.ensemble, seed=args.seed,
-                                    use_ema=not args.no_ema)
-        policy = Policy.load(args.checkpoint, device=args.device, config=inference)
-    except (CheckpointError, ValueError, RuntimeError) as exc:
-        return _fail(str(exc))
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-        signal.signal(signum, signal.SIG_DFL)
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    results = []
-    for rollout in range(args.rollouts):
-        if stop.is_set():
-            break
-        outcome = _run_rollout(args, policy, rollout, stop)
-        if isinstance(outcome, int):
-            return outcome
-        results.append(outcome)
+    inference = InferenceConfig(replan_every=args.replan_every, ensemble=args.ensemble, seed=args.seed,
+                                use_ema=not args.no_ema)
+    policy = Policy.load(args.checkpoint, device=args.device, config=inference)
+    lockstep = args.rig == "sim" and args.pacing != "realtime"
+    config = _rig_config(args, policy.hand_side) if args.rig == "sim" else None
+    outcomes: list[dict] = []
+    runner = SessionRunner(
+        lambda rollout: _rollout_setup(args, policy, config, rollout, lockstep, outcomes),
+        task=args.task, operator=args.operator,
+        recorder_config=config.recorder if config is not None else _real_recorder_config(),
+        config=SessionConfig(episodes=args.rollouts, duration_s=args.duration, pacing=args.pacing),
+        out_dir=args.out, output=args.output, quiet=args.quiet,
+        describe=lambda setup, path: (f"running {policy.name} from {args.checkpoint} on the {setup.rig.name} rig at "
+                                      f"{args.rate:g} Hz, recording {path}"))
+    episodes = runner.run()
+    results = [_rollout_report(e, o, args.lift_check_cm, args.lift_hold_s) for e, o in zip(episodes, outcomes)]
+    if any(r["plans"] == 0 for r in results):
+        raise UsageError("the policy never acted (no complete observation arrived); check the devices")
     checked = [r for r in results if "success" in r]
     summary = {"checkpoint": str(Path(args.checkpoint).resolve()), "variant": policy.name, "rollouts": results}
     if checked:
@@ -215,6 +190,12 @@ def cmd_run_policy(args) -> int:
         Path(args.results).parent.mkdir(parents=True, exist_ok=True)
         Path(args.results).write_text(json.dumps(summary, indent=2))
     return 0
+
+
+def _real_recorder_config():
+    from adaptac_collect.session.recorder import RecorderConfig
+
+    return RecorderConfig()
 
 
 # ---- parser --------------------------------------------------------------------------------------------------------
@@ -250,13 +231,11 @@ def register(sub) -> None:
                                      "rollout is recorded as an episode with /policy/attention.")
     run.add_argument("--rig", choices=("sim", "real"), default="sim")
     run.add_argument("--checkpoint", required=True, help="checkpoint from adaptac-train (.pt or its folder)")
-    run.add_argument("--duration", type=float, default=20.0, help="seconds; 0 = until Ctrl-C")
-    run.add_argument("--out", default="episodes", help="dataset root for the rollout episode")
-    run.add_argument("--output", help="exact episode path")
+    add_session_arguments(run, duration=20.0, episodes=False)  # --rollouts counts the episodes
     run.add_argument("--task", default="policy_rollout")
     run.add_argument("--operator", default="policy")
     run.add_argument("--config", help="sim: YAML with sim/recorder sections (as record); real: the RIG.yaml")
-    run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
+    add_set_argument(run, "sim.object_position_jitter_m=0.02")
     run.add_argument("--device", default="cpu", help="torch device of the policy (cpu, cuda)")
     run.add_argument("--rate", type=float, default=5.0, help="policy steps per second (paper: 5)")
     run.add_argument("--replan-every", dest="replan_every", type=int, default=4, help="steps per model call")

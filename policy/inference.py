@@ -22,25 +22,24 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 
 from adaptac_collect.contract import codec
+from adaptac_collect.session.action_chunks import EnsembleMode, TemporalEnsembler, action_targets
 from adaptac_collect.session.policy_controller import Observation, PolicyDecision
 from policy.data import forces as force_ops
 from policy.data.cloud import PinholeCamera, cloud_features, cloud_from_rgbd
 from policy.data.extract import decode_cloud_xyz, encode_cloud_offset, hand_model
 from policy.data.normalize import ActionNormalizer
-from policy.data.poses import action_poses, actions_to_base
+from policy.data.poses import actions_to_base
 from policy.data.tactile_features import pad_poses_in_camera, tactile_features
 from policy.data_config import DataConfig
 from policy.models import AdapTacPolicy
 from policy.models import batch as contract
 
 Vec3 = tuple[float, float, float]
-EnsembleMode = Literal["act", "new", "avg"]
 
 
 class ObservationError(ValueError):
@@ -122,37 +121,6 @@ class ObservationBuilder:
             contract.TACTILE: features.astype(np.float32, copy=False),
             contract.OBS_NET_FORCE: net.astype(np.float32),
         }
-
-
-# ------------------------------------------------------------------------------------------------ ensemble
-class TemporalEnsembler:
-    """Overlapping action chunks -> one action per step (ACT's temporal ensembling; RISE's modes act/new/avg)."""
-
-    def __init__(self, mode: EnsembleMode = "act", k: float = 0.01):
-        self.mode, self.k = mode, k
-        self._chunks: list[tuple[int, np.ndarray]] = []  # (first step, (H, D) chunk), oldest first
-
-    def reset(self) -> None:
-        self._chunks = []
-
-    def add(self, start_step: int, chunk: np.ndarray) -> None:
-        self._chunks.append((int(start_step), np.asarray(chunk, dtype=np.float64)))
-
-    def action(self, step: int) -> np.ndarray:
-        covering = [c[step - s] for s, c in self._chunks if s <= step < s + len(c)]
-        if not covering:
-            raise ValueError(f"no action chunk covers step {step}; re-plan before the last chunk runs out")
-        if self.mode == "new":
-            return covering[-1]
-        preds = np.stack(covering)
-        if self.mode == "avg":
-            return preds.mean(axis=0)
-        weights = np.exp(-self.k * np.arange(len(preds)))  # oldest first, as ACT
-        return (weights[:, None] * preds).sum(axis=0) / weights.sum()
-
-    def prune(self, step: int) -> None:
-        """Forget chunks that end before ``step``."""
-        self._chunks = [(s, c) for s, c in self._chunks if s + len(c) > step]
 
 
 # -------------------------------------------------------------------------------------------------- policy
@@ -239,34 +207,50 @@ class Policy:
         return base
 
     # ---- the closed loop ---------------------------------------------------------------------------------
-    def act(self, obs: Observation) -> PolicyDecision:
-        """Re-plan on ``obs`` and return the ensembled actions of the next ``replan_every`` steps."""
+    def plan(self, obs: Observation) -> PolicyDecision:
+        """One model call on ``obs``: the whole chunk of H base-frame actions for the ticks from the observation's
+        on (the session's ``PolicyController`` blends chunks and aligns them to its ticks)."""
         sample = self.model_inputs(obs)
         normalized, info = self.predict([sample])
-        self.ensembler.add(self.step, normalized[0])
+        actions = self._held_where_degenerate(self.to_base_actions(normalized[0], obs.base_from_camera), obs)
+        return self._decision(actions, sample, info, normalized[0], obs)
+
+    def act(self, obs: Observation) -> PolicyDecision:
+        """Synchronous use without a controller: re-plan on ``obs`` and return the ensembled actions of the next
+        ``replan_every`` steps (the caller executes them one per control period and calls ``act`` again)."""
+        sample = self.model_inputs(obs)
+        normalized, info = self.predict([sample])
+        plan = self._held_where_degenerate(self.to_base_actions(normalized[0], obs.base_from_camera), obs)
+        self.ensembler.add(self.step, plan)
         steps = range(self.step, self.step + self.config.replan_every)
-        ensembled = np.stack([self.ensembler.action(s) for s in steps])
+        actions = np.stack([self.ensembler.action(s) for s in steps])
         self.step += self.config.replan_every
         self.ensembler.prune(self.step)
-        actions = self.to_base_actions(ensembled, obs.base_from_camera)
-        # A degenerate 6-D rotation (parallel columns) has no rotation: hold the measured TCP pose for those steps.
+        return self._decision(actions, sample, info, normalized[0], obs)
+
+    @staticmethod
+    def _held_where_degenerate(actions: np.ndarray, obs: Observation) -> np.ndarray:
+        """A degenerate 6-D rotation (parallel columns) has no rotation: hold the measured TCP pose there."""
         bad = ~np.isfinite(actions).all(axis=-1)
         if bad.any():
             held = codec.action_vector(np.asarray(obs.arm.tcp_pose, float), np.asarray(obs.hand.position, float))
+            actions = actions.copy()
             actions[bad, 0:9] = held[0:9]
             actions[bad, 9:25] = np.where(np.isfinite(actions[bad, 9:25]), actions[bad, 9:25], held[9:25])
-        poses = action_poses(actions)
-        tcp = np.stack([codec.matrix_to_pose7(p) for p in poses])
+        return actions
+
+    def _decision(self, actions: np.ndarray, sample: dict, info: dict, normalized: np.ndarray,
+                  obs: Observation) -> PolicyDecision:
+        targets = [action_targets(a) for a in actions]
         attention = info.get("attention")
         predicted = info.get("predicted_force")
         return PolicyDecision(
             actions=actions,
-            tcp_targets=tcp,
-            hand_targets=actions[:, 9:25].copy(),
+            tcp_targets=np.stack([t for t, _ in targets]),
+            hand_targets=np.stack([h for _, h in targets]),
             attention=None if attention is None else attention[0].astype(np.float64),
             observed_force=sample[contract.OBS_NET_FORCE].astype(np.float64),
             predicted_force=None if predicted is None else predicted[0].astype(np.float64),
-            info={"plan": self.to_base_actions(normalized[0], obs.base_from_camera),
-                  "voxels": len(sample[contract.CLOUD_COORDS]), "held_steps": int(bad.sum())},
+            info={"plan": self.to_base_actions(normalized, obs.base_from_camera),
+                  "voxels": len(sample[contract.CLOUD_COORDS])},
         )
-

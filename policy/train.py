@@ -28,6 +28,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--config", required=True, help="training YAML/TOML (see configs/)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                         help="config overrides, e.g. batch_size=32 model.variant=rise data.cache_dir=/fast/cache")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=None, dest="set_overrides",
+                        help="a config override, as every adaptac-collect command takes it (repeatable; same as a "
+                             "positional KEY=VALUE)")
     parser.add_argument("--resume", nargs="?", const="last", metavar="CKPT",
                         help="continue from a checkpoint (no value: <output_dir>/checkpoints/last.pt)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -42,7 +45,7 @@ def run(args) -> int:
     from policy.training.trainer import CHECKPOINT_DIR
 
     try:
-        config = load_train_config(args.config, args.overrides)
+        config = load_train_config(args.config, [*args.overrides, *(getattr(args, "set_overrides", None) or [])])
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_FAILED

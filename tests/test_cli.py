@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from adaptac_collect.contract import schema
@@ -36,14 +37,20 @@ def sim_episode(tmp_path_factory) -> tuple[Path, str]:
 def test_record_sim_prints_progress_and_summary(sim_episode):
     path, stdout = sim_episode
     assert "recording" in stdout and "[" in stdout  # progress lines
+    assert "lockstep" in stdout and "real-time factor" in stdout and "worst stamp skew 0.00 ms" in stdout
     assert "/camera/main/color" in stdout and "drops total 0" in stdout
     with Episode(path) as episode:
         topics = episode.topics()
         for topic in ("/camera/main/color", "/camera/main/depth", "/tactile", "/hand/state", "/hand/command",
                       "/arm/state", "/arm/command", "/action", "/tf", "/recorder/stats"):
             assert topics[topic].count > 0, topic
-        assert topics["/tactile"].rate_hz >= 95 and topics["/hand/state"].rate_hz >= 95
-        assert 25 <= topics["/camera/main/color"].rate_hz <= 32
+        # lockstep on sim time: every stream at exactly its configured rate, on any machine
+        assert (topics["/tactile"].count, topics["/hand/state"].count, topics["/arm/state"].count) == (300, 300, 300)
+        assert (topics["/camera/main/color"].count, topics["/camera/main/depth"].count) == (90, 90)
+        assert topics["/action"].count == 90  # the scripted operator at the recorder's 30 Hz control rate
+        stamps = np.array([s.publish_time_ns for s in episode.messages(["/tactile"], decode=False)])
+        assert set(np.diff(stamps)) == {10_000_000}  # 100 Hz on a 500 Hz physics clock: exact
+        assert episode.end_record["pacing"] == "lockstep" and float(episode.end_record["real_time_factor"]) > 0
         assert episode.info.rig == "sim" and episode.info.task == "pick_cube"
         assert episode.hand_model_urdf and "<robot" in episode.hand_model_urdf
         assert "camera/main" in episode.calibration

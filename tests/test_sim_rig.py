@@ -1,5 +1,6 @@
 """The simulated rig, with real MuJoCo physics and EGL rendering."""
 
+import threading
 import time
 
 import mujoco
@@ -182,7 +183,7 @@ def test_lockstep_rates_follow_config(rates):
         assert np.allclose(np.diff(stamps), 1e9 / rate, atol=1e9 / physics)  # on the sim clock, one step of jitter
         assert all(s.host_time_ns == s.device_time_ns for s in samples)  # lockstep: the sim clock is the clock
         assert stamps[-1] == rig.start_ns + rig.sim_time_ns
-    assert rig.real_time_factor() > 0
+    assert rig.stats()["mode"] == "lockstep" and rig.stats()["renders_shed"] == 0
     assert rig.camera.dropped == 0
 
 
@@ -272,7 +273,7 @@ def test_threaded_mode_delivers_samples_and_close_disconnects():
         assert rig.hand.read_state(1.0).position[1] > 0.1  # the command reached the physics thread
         with pytest.raises(RuntimeError, match="lockstep"):
             rig.advance(0.1)
-        assert 0.5 < rig.real_time_factor() < 1.5
+        assert rig.real_time_factor() <= 1.05  # paced: never ahead of the wall clock (slower is shed, not drift)
         assert rig.thread_error is None
     assert rig.closed  # closing all four devices closed the rig
     for read in (rig.camera.read, rig.tactile.read, rig.hand.read_state, rig.arm.read_state):
@@ -284,11 +285,19 @@ def test_threaded_close_wakes_a_blocked_reader():
     rig = SimRig(NO_CAMERA)
     rig.start()
     drain(rig.hand.read_state)
+    outcome = []
+
+    def blocked_read():
+        try:
+            rig.hand.read_state(120.0)  # far longer than the test waits: only close() can end it in time
+        except Exception as exc:  # noqa: BLE001 - the test inspects it
+            outcome.append(exc)
+
+    reader = threading.Thread(target=blocked_read, daemon=True)
+    reader.start()
     rig.close()
-    t0 = time.monotonic()
-    with pytest.raises(DeviceDisconnected):
-        rig.hand.read_state(5.0)
-    assert time.monotonic() - t0 < 1.0
+    reader.join(60.0)
+    assert not reader.is_alive() and len(outcome) == 1 and isinstance(outcome[0], DeviceDisconnected)
 
 
 @pytest.mark.parametrize("side", ["right", "left"])

@@ -41,6 +41,13 @@ def record(path: Path, rig_name: str = "synthetic", seconds: float = 2.0, contro
         controller = sim_controller()
     if patch is not None:
         patch(rig)
+    if rig_name == "sim":  # lockstep, as `record --rig sim`: exact rates and stamps on any machine
+        from adaptac_collect.session.runner import EpisodeSetup, SessionConfig, SessionRunner
+
+        runner = SessionRunner(lambda _index: EpisodeSetup(rig, controller), task=task, operator=operator,
+                               recorder_config=RecorderConfig(), config=SessionConfig(duration_s=seconds),
+                               output=path, quiet=True)
+        return runner.run()[0].path
     info = new_episode_info(task, operator, rig)
     try:
         recorder = Recorder(path, info, rig.devices, controller, RecorderConfig(), rig.calibration, rig.robot,

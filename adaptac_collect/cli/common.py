@@ -38,13 +38,14 @@ def add_set_argument(parser, example: str) -> None:
                         help=f"override a config value, e.g. --set {example} (repeatable)")
 
 
-def add_session_arguments(parser, duration: float, episodes_help: str = "episodes to record in a row, one file "
-                          "each (the sim scene is reset and re-seeded between them)") -> None:
+def add_session_arguments(parser, duration: float, episodes: bool = True) -> None:
     """--duration, --episodes, --pacing, --out (a folder) and --output (a file): the same for every command that
     records a session."""
     parser.add_argument("--duration", type=float, default=duration,
                         help=f"seconds per episode (default {duration:g}); 0 = until Ctrl-C")
-    parser.add_argument("--episodes", type=int, default=1, help=episodes_help)
+    if episodes:
+        parser.add_argument("--episodes", type=int, default=1, help="episodes to record in a row, one file each (the "
+                            "sim scene is reset and re-seeded between them)")
     parser.add_argument("--pacing", choices=("auto", "lockstep", "realtime"), default="auto",
                         help="auto (default): lockstep on the sim rig (sim time is the clock: exact rates and stamps, "
                              "as fast as the CPU allows), real time elsewhere; realtime: pace the sim to the wall "

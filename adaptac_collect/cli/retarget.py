@@ -6,7 +6,7 @@ inside the commands, so `adaptac-collect --help` stays fast.
 
 from __future__ import annotations
 
-from adaptac_collect.cli.common import fail
+from adaptac_collect.cli.common import add_session_arguments, fail
 
 import math
 import signal
@@ -108,14 +108,13 @@ def cmd_teleop(args) -> int:
         video.close()
         return fail(str(exc))
 
-    from adaptac_collect.contract.reader import Episode
-    from adaptac_collect.contract.summary import format_summary, summarize
-    from adaptac_collect.contract.writer import EpisodeExistsError
-    from adaptac_collect.session.recorder import Recorder
-    from adaptac_collect.session.rigs import build_sim_rig, camera_calibration, episode_path_for, new_episode_info
+    from adaptac_collect.session.rigs import build_sim_rig, camera_calibration
+    from adaptac_collect.session.runner import EpisodeSetup, SessionConfig, SessionRunner
     from adaptac_collect.session.teleop import TeleopController, TrackedOperatorSource
 
-    stop = threading.Event()
+    import threading
+
+    stop = threading.Event()  # the end of the video ends the recording
     source = TrackedOperatorSource(video, tracker, config.source, base_from_camera=config.wrist_to_arm.base_from_camera,
                                    on_end=stop.set)
     try:
@@ -129,43 +128,23 @@ def cmd_teleop(args) -> int:
     rig.calibration[f"camera/{OPERATOR_CAMERA_NAME}"] = camera_calibration(OPERATOR_CAMERA_NAME, camera)
     rig.static_transforms.append((schema.FRAME_BASE, schema.camera_frame(OPERATOR_CAMERA_NAME),
                                   camera.extrinsics_base_from_camera))
-    rig.robot.update({"teleop_source": str(source_arg), "retarget_method": config.retarget.mode,
-                      "tracker": config.tracker.backend})
     controller = TeleopController(source, rig.handle.tcp_pose, config)
-    info = new_episode_info(args.task, args.operator, rig)
-    path = Path(args.output) if args.output else episode_path_for(args.out, args.task, info)
-
-    def on_signal(signum, _frame):
-        stop.set()
-        signal.signal(signum, signal.SIG_DFL)  # a second signal stops at once; repair recovers the file
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    try:
-        recorder = Recorder(path, info, rig.devices, controller, recorder_config, calibration=rig.calibration,
-                            robot=rig.robot, hand_model_urdf=rig.hand_model_urdf,
-                            static_transforms=rig.static_transforms)
-    except (EpisodeExistsError, ValueError) as exc:
-        source.close()
-        rig.close()
-        return fail(str(exc))
-    duration = math.inf if args.duration <= 0 else args.duration
     what = f"camera {source_arg}" if isinstance(source_arg, int) else f"video {source_arg} ({video.fps:g} fps)"
-    if not args.quiet:
-        until = f"for {args.duration:g} s" if math.isfinite(duration) else "until Ctrl-C"
-        if not isinstance(source_arg, int):
-            until += " or the end of the video"
-        print(f"teleoperating the sim rig from {what} ({config.side} hand, {config.retarget.mode}); recording {path} "
-              f"{until}", flush=True)
-    try:
-        episode_path = recorder.run(duration, progress=progress_printer(args.quiet), stop_event=stop)
-    except RuntimeError as exc:
-        return fail(str(exc))
-    finally:
+    setup = EpisodeSetup(rig, controller, person_in_loop=True, on_end=source.close,
+                         robot={"teleop_source": str(source_arg), "retarget_method": config.retarget.mode,
+                                "tracker": config.tracker.backend})
+    if args.episodes != 1:
         source.close()
         rig.close()
-    if not args.quiet and sys.stdout.isatty():
-        print()
+        return fail("teleop records one episode per command for now; run it again for the next episode")
+    runner = SessionRunner(
+        lambda _index: setup, task=args.task, operator=args.operator, recorder_config=recorder_config,
+        config=SessionConfig(episodes=1, duration_s=args.duration, pacing=args.pacing), out_dir=args.out,
+        output=args.output, quiet=args.quiet, progress=progress_printer(args.quiet), stop=stop,
+        describe=lambda _setup, path: (f"teleoperating the sim rig from {what} ({config.side} hand, "
+                                       f"{config.retarget.mode}); recording {path}"
+                                       + ("" if isinstance(source_arg, int) else " (or to the end of the video)")))
+    runner.run()
     stats = controller.stats
     print(f"operator: {stats.frames} frames from {what}, {source.late_frames} skipped late; "
           f"{stats.followed_frames + stats.held_frames} retargeted (the newest each control tick): "
@@ -177,8 +156,6 @@ def cmd_teleop(args) -> int:
     if stats.frames and not stats.followed_frames:
         print(f"warning: no operator frame could be followed: is a {config.side} hand visible (use --hand to pick the "
               "side)?", file=sys.stderr)
-    with Episode(episode_path) as episode:
-        print(format_summary(summarize(episode)))
     return 0
 
 
@@ -284,12 +261,9 @@ def register(sub) -> None:
     teleop.add_argument("--hand", choices=HAND_SIDES, help="operator (and robot) hand side (default from config: right)")
     teleop.add_argument("--method", choices=RETARGET_METHODS, default=None,
                         help="retargeting cost (default from config: dexpilot)")
-    teleop.add_argument("--duration", type=float, default=0.0,
-                        help="seconds to record; 0 (default) = until the video ends or Ctrl-C")
+    add_session_arguments(teleop, duration=0.0)  # 0: until the video ends or Ctrl-C
     teleop.add_argument("--task", default="teleop", help="task name (also the sub-folder of --out)")
     teleop.add_argument("--operator", default="unknown", help="who demonstrates")
-    teleop.add_argument("--out", default="episodes", help="dataset root directory (default: ./episodes)")
-    teleop.add_argument("--output", help="exact episode path (overrides --out naming)")
     teleop.add_argument("--max-frames", type=int, help="use only the first N frames of the video")
     teleop.add_argument("--model", help="MediaPipe hand_landmarker.task (default: $ADAPTAC_HAND_LANDMARKER, else "
                         "~/.cache/adaptac/hand_landmarker.task)")

@@ -34,6 +34,8 @@ class EpisodeSummary:
     errors: dict[str, str] = field(default_factory=dict)  # topic -> "N (last error)": failed commands
     inter_stream_skew_ms: float = 0.0  # spread of stamp skews across streams (sensor streams only)
     complete: bool = True  # has the end record of a clean stop
+    pacing: str = ""  # lockstep (sim time) or realtime, from the end record
+    real_time_factor: str = ""  # lockstep: sim seconds per wall second the recording ran at
 
     @property
     def worst_align_skew_ms(self) -> float:
@@ -46,7 +48,9 @@ _SENSOR_PREFIXES = ("/camera/", schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE, s
 
 def summarize(episode: Episode, alignment_rate_hz: float = SUMMARY_ALIGNMENT_RATE_HZ) -> EpisodeSummary:
     topics = episode.topics()
-    summary = EpisodeSummary(str(episode.path), episode.info, episode.duration_s, complete=episode.end_record is not None)
+    end = episode.end_record or {}
+    summary = EpisodeSummary(str(episode.path), episode.info, episode.duration_s, complete=episode.end_record is not None,
+                             pacing=end.get("pacing", ""), real_time_factor=end.get("real_time_factor", ""))
     skews: dict[str, list[int]] = {t: [] for t in topics}
     first: dict[str, int] = {}
     last: dict[str, int] = {}
@@ -99,7 +103,9 @@ def format_summary(summary: EpisodeSummary) -> str:
         f"episode   {summary.path}",
         f"task      {info.task}   operator {info.operator}   rig {info.rig}   hand {info.hand_side}",
         f"schema    v{info.schema_version}   software {info.software_version}   id {info.episode_id}",
-        f"duration  {summary.duration_s:.2f} s" + ("" if summary.complete else "   (no clean end record: repaired?)"),
+        f"duration  {summary.duration_s:.2f} s" + ("" if summary.complete else "   (no clean end record: repaired?)")
+        + (f"   pacing {summary.pacing}" if summary.pacing else "")
+        + (f" (real-time factor {float(summary.real_time_factor):.2f}x)" if summary.real_time_factor else ""),
         "",
         f"{'topic':32s} {'count':>7s} {'rate Hz':>8s} {'drops':>6s} {'stamp skew ms':>14s} {'5Hz align ms':>13s}",
     ]

@@ -2,14 +2,19 @@
 
 The recorder owns the device loops (one reader per device). To let the policy see the same samples without taking
 them from the recorder, the devices are wrapped in taps (``tap_devices``): each read passes through unchanged and
-its sample is kept as the newest of its stream in ``LatestSamples``. At the policy rate (5 Hz, as the paper's
-collection and inference) ``PolicyController.step`` bundles the newest samples into an ``Observation``, asks the
-policy for a chunk of actions when the previous chunk is used up, and returns one action per tick as a ``Command``;
-the recorder sends it through ``Hand.command`` / ``Arm.command_tcp`` and logs ``/action`` (source ``policy``) and,
-through ``Command.extra_messages``, ``/policy/attention``.
+its sample is kept as the newest of its stream in ``LatestSamples``.
+
+Time: every ``step`` is one control tick (5 Hz, the paper's rate: the runner ticks a controller at its ``rate_hz``).
+Planning is asynchronous to the tick, as in real-time action chunking: every ``replan_every`` ticks the newest
+observation goes to a planner thread while the controller keeps executing the chunks it has; a finished plan covers
+the ticks from the one its observation was taken at, so it is used from the tick it is ready, aligned by that
+observation's tick (the actions it planned for ticks already past are skipped). Overlapping chunks are blended per
+tick (``action_chunks.TemporalEnsembler``). A plan that needed more than ``replan_every`` ticks is late; late plans,
+ticks with no action, plan times and the tick periods go into the episode's end record. In lockstep (sim time waits
+for the plan) planning runs in the tick itself, so a rollout is deterministic on any machine.
 
 This module knows nothing of the policy's code (``adaptac_collect`` imports no policy code): anything with
-``reset()`` and ``act(Observation) -> PolicyDecision`` drives the rig (``policy.inference.Policy`` does).
+``reset()`` and ``plan(Observation) -> PolicyDecision`` drives the rig (``policy.inference.Policy`` does).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from typing import Protocol
 import numpy as np
 
 from adaptac_collect.contract import schema
+from adaptac_collect.session.action_chunks import ENSEMBLE_MODES, TemporalEnsembler, action_targets
 from adaptac_collect.session.controllers import Command, Controller
 from adaptac_collect.devices.base import (
     Arm,
@@ -33,7 +39,7 @@ from adaptac_collect.devices.base import (
     TactileFrame,
     TactileSensor,
 )
-from adaptac_collect.session.recorder import RigDevices
+from adaptac_collect.devices.rig import RigDevices
 
 NS_PER_S = 1_000_000_000
 ATTENTION_LABELS = ("visual", "tactile")  # order of AdapTacPolicy's attention weights
@@ -80,7 +86,8 @@ class PolicyDecision:
 class ActionPolicy(Protocol):
     def reset(self) -> None: ...
 
-    def act(self, observation: Observation) -> PolicyDecision: ...
+    def plan(self, observation: Observation) -> PolicyDecision:
+        """A chunk of actions for the ticks from the observation's on (``PolicyDecision.actions`` (H, 25))."""
 
 
 # ------------------------------------------------------------------------------------------------------- taps
@@ -187,23 +194,95 @@ def tap_devices(devices: RigDevices, latest: LatestSamples) -> RigDevices:
 @dataclass(frozen=True)
 class PolicyControllerConfig:
     rate_hz: float = 5.0  # the paper's collection and inference rate
-    # A bundle whose oldest sample is older than this is not acted on (a stalled stream); the tick is skipped.
+    replan_every: int = 4  # ticks between re-plans (RISE / AdapTac eval: 4)
+    ensemble: str = "act"  # temporal ensembling of overlapping chunks: act, new, avg
+    ensemble_k: float = 0.01  # ACT / RISE weight decay over the age rank
+    # A bundle whose oldest sample is older than this is not planned on (a stalled stream); the re-plan waits.
     max_observation_age_s: float = 0.25
+    asynchronous: bool = True  # plan in a thread while the tick goes on (False: plan inside the tick)
     source: str = "policy"  # written into /action
 
     def __post_init__(self):
         if self.rate_hz <= 0 or self.max_observation_age_s <= 0:
             raise ValueError("rate_hz and max_observation_age_s must be positive")
+        if self.replan_every < 1:
+            raise ValueError(f"replan_every must be at least 1, got {self.replan_every}")
+        if self.ensemble not in ENSEMBLE_MODES:
+            raise ValueError(f"ensemble must be one of {ENSEMBLE_MODES}, got {self.ensemble!r}")
 
 
 @dataclass
 class PolicyControllerStats:
-    decisions: int = 0  # policy.act calls
+    decisions: int = 0  # plans finished
     actions_sent: int = 0
-    waiting_ticks: int = 0  # ticks with a stream not yet seen
-    stale_ticks: int = 0  # ticks skipped for an old observation
-    decision_seconds: list[float] = field(default_factory=list)
+    waiting_ticks: int = 0  # ticks before the first plan was ready, or with a stream not yet seen
+    stale_ticks: int = 0  # re-plans put off for an old observation
+    starved_ticks: int = 0  # ticks after the first plan with no chunk covering them (plans came too late)
+    late_plans: int = 0  # plans ready more than replan_every ticks after their observation
+    decision_seconds: list[float] = field(default_factory=list)  # wall time per plan
+    plan_delay_ticks: list[int] = field(default_factory=list)  # ticks from a plan's observation to its use
+    tick_times_ns: list[int] = field(default_factory=list)  # monotonic wall time of each tick
     attention: list[np.ndarray] = field(default_factory=list)
+
+    def tick_periods_ms(self) -> np.ndarray:
+        return np.diff(np.asarray(self.tick_times_ns, dtype=np.float64)) / 1e6
+
+
+class _PlannerThread:
+    """One plan at a time in a background thread; the tick polls for the result."""
+
+    def __init__(self, plan):
+        self._plan = plan
+        self._lock = threading.Lock()
+        self._work = threading.Condition(self._lock)
+        self._job = None  # (observation, tick)
+        self._result = None  # (tick, observation, decision | exception, seconds)
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="policy-planner", daemon=True)
+        self._thread.start()
+
+    @property
+    def busy(self) -> bool:
+        with self._lock:
+            return self._job is not None or self._result is not None
+
+    def submit(self, observation, tick: int) -> None:
+        with self._lock:
+            self._job = (observation, tick)
+            self._work.notify()
+
+    def poll(self, wait: bool = False):
+        with self._lock:
+            while wait and self._result is None and self._job is not None and not self._closed:
+                self._work.wait()
+            result, self._result = self._result, None
+            return result
+
+    def _run(self) -> None:
+        import time
+
+        while True:
+            with self._lock:
+                while self._job is None and not self._closed:
+                    self._work.wait()
+                if self._closed:
+                    return
+                observation, tick = self._job
+            started = time.perf_counter()
+            try:
+                outcome = self._plan(observation)
+            except Exception as exc:  # noqa: BLE001 - handed to the tick, which reports it
+                outcome = exc
+            with self._lock:
+                self._result = (tick, observation, outcome, time.perf_counter() - started)
+                self._job = None
+                self._work.notify_all()
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._work.notify_all()
+        self._thread.join(timeout=30)
 
 
 class PolicyController(Controller):
@@ -219,22 +298,34 @@ class PolicyController(Controller):
         self.camera_name = camera_name
         self.config = config
         self._now = clock or process_clock.now_ns
-        self._period_ns = round(NS_PER_S / config.rate_hz)
-        self._next_ns: int | None = None
-        self._queue: list[tuple[np.ndarray, np.ndarray]] = []
+        self.ensembler = TemporalEnsembler(config.ensemble, config.ensemble_k)
+        self._planner: _PlannerThread | None = None
+        self._tick = 0
+        self._last_plan_tick: int | None = None
         self.stats = PolicyControllerStats()
+
+    @property
+    def rate_hz(self) -> float:
+        return self.config.rate_hz
 
     def reset(self) -> None:
         self.policy.reset()
-        self._next_ns = None
-        self._queue = []
+        self.ensembler.reset()
+        self._tick = 0
+        self._last_plan_tick = None
         self.stats = PolicyControllerStats()
+        if self.config.asynchronous and self._planner is None:
+            self._planner = _PlannerThread(self.policy.plan)
+
+    def close(self) -> None:
+        if self._planner is not None:
+            self._planner.close()
+            self._planner = None
 
     def observation(self, now_ns: int) -> Observation | None:
         samples = [self.latest.get(camera_stream(self.camera_name)), self.latest.get("tactile"),
                    self.latest.get("hand"), self.latest.get("arm")]
         if any(s is None for s in samples):
-            self.stats.waiting_ticks += 1
             return None
         rgbd, tactile, hand, arm = samples
         obs = Observation(rgbd, self.camera.intrinsics, np.asarray(self.camera.extrinsics_base_from_camera),
@@ -256,28 +347,82 @@ class PolicyController(Controller):
         schema.stamp(message, stamp_ns)
         return message
 
+    def _use(self, result, tick: int, extra: list) -> None:
+        """A finished plan: its chunk joins the ensemble from its observation's tick on."""
+        plan_tick, obs, decision, seconds = result
+        if isinstance(decision, Exception):
+            raise RuntimeError(f"the policy failed to plan: {decision!r}") from decision
+        actions = np.asarray(decision.actions, dtype=np.float64)
+        if actions.ndim != 2 or len(actions) == 0:
+            raise ValueError(f"the policy returned an empty or malformed action chunk {actions.shape}")
+        self.ensembler.add(plan_tick, actions)
+        self.stats.decisions += 1
+        self.stats.decision_seconds.append(seconds)
+        self.stats.plan_delay_ticks.append(tick - plan_tick)
+        if tick - plan_tick > self.config.replan_every:
+            self.stats.late_plans += 1
+        if decision.attention is not None:
+            self.stats.attention.append(np.asarray(decision.attention, dtype=float).reshape(-1))
+            extra.append((schema.TOPIC_POLICY_ATTENTION, self._attention_message(decision, obs.time_ns)))
+
+    def _plan_now(self, obs: Observation, tick: int, extra: list) -> None:
+        import time
+
+        started = time.perf_counter()
+        decision = self.policy.plan(obs)
+        self._use((tick, obs, decision, time.perf_counter() - started), tick, extra)
+
     def step(self, now_ns: int) -> Command | None:
-        if self._next_ns is not None and now_ns < self._next_ns:
-            return None
-        extra = []
-        if not self._queue:
+        import time
+
+        tick = self._tick
+        self._tick += 1
+        self.stats.tick_times_ns.append(time.monotonic_ns())
+        extra: list = []
+        planner = self._planner if self.config.asynchronous else None
+        if planner is not None:
+            finished = planner.poll()
+            if finished is not None:
+                self._use(finished, tick, extra)
+        due = self._last_plan_tick is None or tick - self._last_plan_tick >= self.config.replan_every
+        if due and (planner is None or not planner.busy):
             obs = self.observation(now_ns)
-            if obs is None:
-                return None  # try again on the next control tick
-            started = self._now()
-            decision = self.policy.act(obs)
-            self.stats.decision_seconds.append((self._now() - started) / NS_PER_S)
-            self.stats.decisions += 1
-            self._queue = list(zip(np.asarray(decision.tcp_targets), np.asarray(decision.hand_targets)))
-            if not self._queue:
-                raise ValueError("the policy returned an empty action chunk")
-            if decision.attention is not None:
-                self.stats.attention.append(np.asarray(decision.attention, dtype=float).reshape(-1))
-                extra.append((schema.TOPIC_POLICY_ATTENTION, self._attention_message(decision, obs.time_ns)))
-        # Ticks keep the policy period from the first action on; a late tick (slow inference) restarts the grid.
-        self._next_ns = now_ns + self._period_ns if self._next_ns is None or now_ns - self._next_ns > \
-            self._period_ns else self._next_ns + self._period_ns
-        tcp, hand_q = self._queue.pop(0)
+            if obs is not None:
+                self._last_plan_tick = tick
+                if planner is None:
+                    self._plan_now(obs, tick, extra)
+                else:
+                    planner.submit(obs, tick)
+                    if self.stats.decisions == 0:
+                        # Nothing to execute yet: the first plan is waited for (the rig holds still meanwhile).
+                        self._use(planner.poll(wait=True), tick, extra)
+        if not self.ensembler.covers(tick):
+            if self.stats.decisions:
+                self.stats.starved_ticks += 1
+            else:
+                self.stats.waiting_ticks += 1
+            return Command(None, None, source=self.config.source, extra_messages=extra) if extra else None
+        tcp, hand_q = action_targets(self.ensembler.action(tick))
+        self.ensembler.prune(tick)
         self.stats.actions_sent += 1
-        return Command(tcp_target=np.asarray(tcp, float), hand_q=np.asarray(hand_q, float),
-                       source=self.config.source, extra_messages=extra)
+        return Command(tcp_target=tcp, hand_q=hand_q, source=self.config.source, extra_messages=extra)
+
+    def end_record(self) -> dict[str, str]:
+        """What the episode's end record keeps of this rollout's timing."""
+        s = self.stats
+        periods = s.tick_periods_ms()
+        seconds = np.asarray(s.decision_seconds, dtype=np.float64) * 1e3
+        out = {
+            "policy_plans": str(s.decisions),
+            "policy_late_plans": str(s.late_plans),
+            "policy_starved_ticks": str(s.starved_ticks),
+            "policy_actions_sent": str(s.actions_sent),
+            "policy_planning": "asynchronous" if self.config.asynchronous else "in the tick",
+        }
+        if len(seconds):
+            out["policy_plan_ms"] = (f"median {np.median(seconds):.1f}, p90 {np.percentile(seconds, 90):.1f}, "
+                                     f"max {seconds.max():.1f}")
+        if len(periods):
+            out["control_tick_period_ms"] = (f"median {np.median(periods):.2f}, p1 {np.percentile(periods, 1):.2f}, "
+                                             f"p99 {np.percentile(periods, 99):.2f}")
+        return out

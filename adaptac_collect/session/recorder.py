@@ -591,6 +591,7 @@ class Recorder:
             "errors": "; ".join(f"{c.topic}: {c.errors} ({c.last_error})" for c in streams if c.errors),
             "realtime_device_loops": f"{self.realtime_loops['granted']} granted, {self.realtime_loops['denied']} denied",
             **self.end_record_extra,
+            **(self.controller.end_record() if hasattr(self.controller, "end_record") else {}),
         }
 
     # ---- live view for progress --------------------------------------------------------------------------------

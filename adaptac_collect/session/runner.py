@@ -91,7 +91,8 @@ class SessionRunner:
                  recorder_config: RecorderConfig, config: SessionConfig, out_dir: str | Path = "episodes",
                  output: str | Path | None = None, quiet: bool = False,
                  progress: Callable[[Recorder], None] | None = None,
-                 describe: Callable[[EpisodeSetup, Path], str] | None = None):
+                 describe: Callable[[EpisodeSetup, Path], str] | None = None,
+                 stop: threading.Event | None = None):
         if output is not None and Path(output).is_dir():
             raise UsageError(f"--output {output} is a folder; --output names the episode file, --out the folder")
         self.build = build
@@ -102,7 +103,7 @@ class SessionRunner:
         self.quiet = quiet
         self.progress = progress
         self.describe = describe
-        self.stop = threading.Event()
+        self.stop = stop or threading.Event()  # set by SIGINT/SIGTERM, or by a source that ended
         self.results: list[EpisodeResult] = []
 
     # ---- the session ------------------------------------------------------------------------------------------
@@ -177,6 +178,7 @@ class SessionRunner:
         except BaseException:
             _close(setup)
             raise
+        recorder.end_record_extra["pacing"] = pacing
         if not self.quiet:
             what = self.describe(setup, path) if self.describe else f"recording {path} on the {rig.name} rig"
             how_long = f"for {self.config.duration_s:g} s" if self.config.bounded else "until Ctrl-C"
@@ -229,10 +231,10 @@ class SessionRunner:
         next_quantum, next_control = quantum_ns, 0
         next_progress = time.monotonic() + self.config.progress_interval_s
         primary_topics = _primary_topics(recorder.devices)
-        recorder.end_record_extra["pacing"] = "lockstep"
         if controller is not None:
             controller.reset()
         recorder.start()
+        wall0 = time.perf_counter()
         try:
             while not self.stop.is_set() and recorder.error is None:
                 elapsed = sim.sim_time_ns - t0
@@ -260,6 +262,12 @@ class SessionRunner:
             sim_seconds = (sim.sim_time_ns - t0) / NS_PER_S
         finally:
             self._wait_for_recorder(recorder, sim, primary_topics)
+            wall = time.perf_counter() - wall0
+            if wall > 0:
+                recorder.end_record_extra["real_time_factor"] = f"{(sim.sim_time_ns - t0) / NS_PER_S / wall:.3f}"
+            end_record = getattr(controller, "end_record", None)
+            if end_record is not None:
+                recorder.end_record_extra.update(end_record())
             path = recorder.stop()
         return path, sim_seconds
 
