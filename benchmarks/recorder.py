@@ -339,6 +339,9 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
         summary = summarize(episode)
         stats = list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message
         realtime = (episode.end_record or {}).get("realtime_device_loops", "unknown")
+        skews: dict[str, list[int]] = {t: [] for t in expected}
+        for sample in episode.messages(list(expected), decode=False):
+            skews[sample.topic].append(abs(sample.log_time_ns - sample.publish_time_ns))
     received = {s.topic: s.received for s in stats.streams}
     dropped = {s.topic: s.dropped + s.device_dropped for s in stats.streams}
     streams = {}
@@ -348,6 +351,7 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
             "expected": n, "received": received.get(topic, 0), "written": t.count if t else 0,
             "dropped": dropped.get(topic, 0), "target_hz": rates[topic], "rate_hz": t.rate_hz if t else 0.0,
             "max_skew_ms": t.stamp_skew_max_ms if t else 0.0,
+            "p99_skew_ms": float(np.percentile(skews[topic], 99)) / 1e6 if skews[topic] else 0.0,
         }
     cores = cpu / wall if wall > 0 else 0.0
     worst_skew = summary.inter_stream_skew_ms
@@ -358,6 +362,7 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
         "wall_s": wall, "cpu_s": cpu, "cpu_cores": cores, "source_cpu_s": source_cpu_s,
         "source_cores": source_cpu_s / wall if wall > 0 else 0.0,
         "drops": drops, "worst_skew_ms": worst_skew,
+        "worst_p99_skew_ms": max(s["p99_skew_ms"] for s in streams.values()),
         "size_bytes": size_bytes, "size_mb": size_bytes / 1e6,
         "bytes_per_min": size_bytes / config.duration_s * 60, "mb_per_min": size_bytes / 1e6 / config.duration_s * 60,
         "realtime": realtime, "streams": streams,
@@ -418,15 +423,16 @@ def format_table(r: dict) -> str:
     lines.append(f"{'  of which the replayed sources':36s} {r['source_cores']:12.4f}")
     lines.append(f"{'worst stamp skew (ms)':36s} {r['worst_skew_ms']:12.2f} {g['worst_skew_ms']['goal']:>10s} "
                  f"{verdict[g['worst_skew_ms']['pass']]:>7s}")
+    lines.append(f"{'  worst p99 stamp skew (ms)':36s} {r['worst_p99_skew_ms']:12.2f}")
     lines.append(f"{'MB per minute':36s} {r['mb_per_min']:12.1f} {'report':>10s}")
     lines.append(f"{'bytes per minute':36s} {r['bytes_per_min']:12.0f} {'report':>10s}")
     lines.append(f"device loops with SCHED_FIFO priority: {r['realtime']} (denied = no CAP_SYS_NICE: skew then grows)")
     lines.append("")
     lines.append(f"{'topic':22s} {'expected':>8s} {'received':>8s} {'written':>8s} {'dropped':>7s} {'target Hz':>9s} "
-                 f"{'rate Hz':>8s} {'max skew ms':>11s}")
+                 f"{'rate Hz':>8s} {'p99 skew ms':>11s} {'max skew ms':>11s}")
     for topic, s in r["streams"].items():
         lines.append(f"{topic:22s} {s['expected']:8d} {s['received']:8d} {s['written']:8d} {s['dropped']:7d} "
-                     f"{s['target_hz']:9.1f} {s['rate_hz']:8.2f} {s['max_skew_ms']:11.2f}")
+                     f"{s['target_hz']:9.1f} {s['rate_hz']:8.2f} {s['p99_skew_ms']:11.2f} {s['max_skew_ms']:11.2f}")
     return "\n".join(lines)
 
 

@@ -40,8 +40,8 @@ def test_smoke_run_reports_every_figure_and_exact_sample_counts(bench, tmp_path,
                          "--json", str(out)])
     table = capsys.readouterr().out
     report = json.loads(out.read_text())
-    for key in ("drops", "cpu_cores", "source_cores", "worst_skew_ms", "mb_per_min", "bytes_per_min", "wall_s",
-                "streams", "goals", "machine", "realtime"):
+    for key in ("drops", "cpu_cores", "source_cores", "worst_skew_ms", "worst_p99_skew_ms", "mb_per_min",
+                "bytes_per_min", "wall_s", "streams", "goals", "machine", "realtime"):
         assert key in report and key in result, key
     assert set(report["goals"]) == {"drops", "cpu_cores", "worst_skew_ms"}
     assert all(isinstance(g["pass"], bool) for g in report["goals"].values())
