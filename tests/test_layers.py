@@ -201,11 +201,7 @@ def check_layers(root: Path) -> list[str]:
 # ---------------------------------------------------------------------------------------------------- the repository
 # Violations known when this test was written, as (file, imported module): tolerated so that the suite stays green
 # while their owners move them, and strict: an entry that no longer occurs fails the test, so it must be deleted here.
-KNOWN_VIOLATIONS = {
-    # the codec encodes the device sample dataclasses (ArmState, HandState, TactileFrame, plus CameraIntrinsics and
-    # OperatorHandFrame, now in retarget); fix: move the sample types into the contract (devices.base re-exports).
-    ("adaptac_collect/contract/codec.py", "adaptac_collect.devices.base"),
-}
+KNOWN_VIOLATIONS: set[tuple[str, str]] = set()  # (file, imported module) pairs tolerated while being fixed
 
 
 def test_the_repository_keeps_its_layers():

@@ -58,6 +58,15 @@ class GatedPolicy:
                               hand_targets=np.zeros((HORIZON, 16)), attention=np.array([0.5, 0.5]))
 
 
+def _wait_for(condition, attempts: int = 30000) -> None:
+    """Until the planner thread has done what the test released it to do (no time bound is asserted)."""
+    for _ in range(attempts):
+        if condition():
+            return
+        threading.Event().wait(0.001)
+    raise AssertionError("the planner thread never finished")
+
+
 def test_asynchronous_plans_are_used_from_the_tick_they_are_ready_aligned_to_their_observation():
     latest, policy = LatestSamples(), GatedPolicy()
     config = PolicyControllerConfig(replan_every=4, ensemble="new", asynchronous=True)
@@ -69,8 +78,11 @@ def test_asynchronous_plans_are_used_from_the_tick_they_are_ready_aligned_to_the
             now = tick * 200_000_000
             _fill(latest, now)
             if tick == 0:
-                policy.release.release()  # the first plan is waited for: nothing to execute before it
+                policy.release.release()  # the first plan finishes during tick 0 -> used from tick 1
             command = controller.step(now)
+            if tick == 0:
+                assert command is None  # nothing to execute yet, and the tick does not wait for the plan
+                _wait_for(lambda: controller._planner._result is not None)
             if tick in (4, 8):
                 assert policy.started.acquire(timeout=30)  # the re-plan started on the planner thread
             if tick == 5:
@@ -81,20 +93,18 @@ def test_asynchronous_plans_are_used_from_the_tick_they_are_ready_aligned_to_the
                 executed[tick] = command.tcp_target[0]
             # let the planner thread finish before the next tick polls (a deterministic interleaving)
             if tick in (5, 11):
-                for _ in range(3000):
-                    if policy.planned_at and len(policy.planned_at) == (2 if tick == 5 else 3):
-                        break
-                    threading.Event().wait(0.001)
+                _wait_for(lambda: controller._planner._result is not None)
     finally:
+        policy.release.release()  # the plan of tick 12 is still waiting: let it end before the planner closes
         controller.close()
-    assert policy.planned_at == [0, 4, 8]
-    # ticks 0-5 from plan 0 (index = tick), 6-11 from plan 4 at index tick - 4, 12-13 from plan 8 at tick - 8
+    assert policy.planned_at[:3] == [0, 4, 8]
+    # ticks 1-5 from plan 0 (index = tick), 6-11 from plan 4 at index tick - 4, 12-13 from plan 8 at tick - 8
     expected = {t: (0 if t < 6 else 4000 if t < 12 else 8000) + t - (0 if t < 6 else 4 if t < 12 else 8)
-                for t in range(14)}
+                for t in range(1, 14)}
     assert executed == pytest.approx(expected)
     s = controller.stats
     assert s.decisions == 3 and s.late_plans == 0 and s.starved_ticks == 0  # plan 8 ready at tick 12: exactly 4
-    assert s.plan_delay_ticks == [0, 2, 4]
+    assert s.plan_delay_ticks == [1, 2, 4] and s.waiting_ticks == 1
 
 
 def test_a_plan_later_than_its_chunk_starves_ticks_and_is_counted_late():
@@ -109,13 +119,15 @@ def test_a_plan_later_than_its_chunk_starves_ticks_and_is_counted_late():
             _fill(latest, tick * 200_000_000)
             command = controller.step(tick * 200_000_000)
             sent.append(command is not None and command.tcp_target is not None)
+            if tick == 0:
+                _wait_for(lambda: controller._planner._result is not None)
             if tick == 4:
                 assert policy.started.acquire(timeout=30)
     finally:
         policy.release.release()
         controller.close()
-    # plan 0 covers ticks 0-7 (horizon 8); the plan of tick 4 never finished: ticks 8-11 have no action
-    assert sent == [True] * 8 + [False] * 4
+    # plan 0 covers ticks 0-7 (horizon 8; used from tick 1); the plan of tick 4 never finished: ticks 8-11 starve
+    assert sent == [False] + [True] * 7 + [False] * 4
     assert controller.stats.starved_ticks == 4
 
 

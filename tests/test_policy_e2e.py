@@ -40,6 +40,9 @@ EPISODE_SECONDS = 6
 # from what it sees (measured 0.09 and 0.21 of it on two recordings after the tiny config's 1000 steps, EMA weights).
 MAX_MSE_FRACTION_OF_CONSTANT_PREDICTOR = 0.5
 MAX_MSE = 0.01  # and at most an RMS error of 0.1 (5 % of the [-1, 1] range) per dimension
+# The module's fixtures train a tiny policy (1000 steps): minutes on a slow, loaded 2-core machine. A per-test
+# budget, not a speed claim: how fast training runs is benchmarks/policy_train.py's business.
+pytestmark = pytest.mark.timeout(1500)
 
 
 def run(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:

@@ -110,8 +110,16 @@ def test_pressing_one_fingertip_on_the_table():
         if other != "index_tip":
             assert np.linalg.norm(rig.contact_force_on_pad(other)) < 0.05
             assert np.abs(taxels[PAD_NAMES.index(other)]).sum() < 0.05
-    # the arm feels the reaction too
+    # the arm feels the reaction too: the reported wrench is the contact force on the whole hand, checked against
+    # MuJoCo's own per-body external forces (cfrc_ext, computed independently of the rig's contact loop)
     assert drain(rig.arm.read_state)[-1].external_wrench[2] > 0.5 * contact[2]
+    import mujoco
+
+    with rig._lock:
+        mujoco.mj_rnePostConstraint(rig.model, rig.data)
+        on_hand = rig.data.cfrc_ext[np.asarray(rig.index.hand_bodies)][:, 3:].sum(axis=0)
+        wrench = rig.external_wrench()
+    assert np.allclose(wrench[:3], on_hand, rtol=0.02, atol=0.01), (wrench[:3], on_hand)
 
 
 def test_camera_frames_and_depth_geometry():

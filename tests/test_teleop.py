@@ -23,14 +23,14 @@ from adaptac_collect.devices.base import (
     OperatorHandSource,
 )
 from adaptac_collect.contract.reader import Episode
-from adaptac_collect.session.teleop import (
+from adaptac_collect.session.offline_retarget import retarget_keypoints
+from adaptac_collect.session.operator_source import TrackedOperatorSource
+from adaptac_collect.session.teleop import TeleopController
+from adaptac_collect.session.teleop_config import (
     STATUS_HELD_OUTSIDE_IMAGE,
     STATUS_HELD_WRONG_SIDE,
     OperatorSourceConfig,
     TeleopConfig,
-    TeleopController,
-    TrackedOperatorSource,
-    retarget_keypoints,
 )
 from retarget.config import MediaPipeConfig, RetargetConfig, TrackerConfig
 from retarget.hand_model import LeapHandModel

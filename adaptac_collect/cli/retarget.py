@@ -6,13 +6,11 @@ inside the commands, so `adaptac-collect --help` stays fast.
 
 from __future__ import annotations
 
-from adaptac_collect.cli.common import add_session_arguments, fail
-
 import math
-import signal
 import sys
-import threading
 from pathlib import Path
+
+from adaptac_collect.cli.common import add_session_arguments, fail
 
 RETARGET_METHODS = ("dexpilot", "vector", "position")
 HAND_SIDES = ("right", "left")
@@ -45,7 +43,7 @@ def _teleop_config(data: dict, side: str | None, method: str | None, model_path:
     import dataclasses
 
     from adaptac_collect import config_io
-    from adaptac_collect.session.teleop import TeleopConfig
+    from adaptac_collect.session.teleop_config import TeleopConfig
 
     config = config_io.from_dict(TeleopConfig, data.get("teleop") or {}, "teleop")
     if side:  # tracker and retargeter together
@@ -79,7 +77,7 @@ def cmd_teleop(args) -> int:
     from adaptac_collect.contract import schema
     from adaptac_collect.cli.common import progress_printer
     from adaptac_collect.config_io import ConfigError
-    from adaptac_collect.session.teleop import OPERATOR_CAMERA_NAME
+    from adaptac_collect.session.teleop_config import OPERATOR_CAMERA_NAME
 
     if args.max_frames is not None and args.max_frames < 1:
         return fail(f"--max-frames must be at least 1, got {args.max_frames}")
@@ -110,7 +108,8 @@ def cmd_teleop(args) -> int:
 
     from adaptac_collect.session.rigs import build_sim_rig, camera_calibration
     from adaptac_collect.session.runner import EpisodeSetup, SessionConfig, SessionRunner
-    from adaptac_collect.session.teleop import TeleopController, TrackedOperatorSource
+    from adaptac_collect.session.operator_source import TrackedOperatorSource
+    from adaptac_collect.session.teleop import TeleopController
 
     import threading
 
@@ -187,7 +186,7 @@ def cmd_retarget(args) -> int:
 
     from tqdm import tqdm
 
-    from adaptac_collect.session.teleop import retarget_video
+    from adaptac_collect.session.offline_retarget import retarget_video
 
     total = video.frame_count
     if args.max_frames is not None:
@@ -221,7 +220,7 @@ def cmd_retarget_keypoints(args) -> int:
     from retarget.config import RetargetConfig
     from retarget.keypoints_io import load_keypoints
 
-    from adaptac_collect.session.teleop import retarget_keypoints
+    from adaptac_collect.session.offline_retarget import retarget_keypoints
 
     try:
         keypoints = load_keypoints(args.keypoints)
@@ -268,7 +267,7 @@ def register(sub) -> None:
     teleop.add_argument("--model", help="MediaPipe hand_landmarker.task (default: $ADAPTAC_HAND_LANDMARKER, else "
                         "~/.cache/adaptac/hand_landmarker.task)")
     teleop.add_argument("--config", help="YAML/TOML file with sections sim, recorder, teleop "
-                        "(teleop: see adaptac_collect/session/teleop.py TeleopConfig)")
+                        "(teleop: see adaptac_collect/session/teleop_config.py TeleopConfig)")
     teleop.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config value, e.g. --set teleop.wrist_to_arm.position_scale=1.5 (repeatable)")
     teleop.add_argument("--quiet", action="store_true", help="no progress line")

@@ -9,13 +9,9 @@ import cv2
 import numpy as np
 
 from adaptac_collect.contract import schema
-from adaptac_collect.devices.base import (
-    ArmState,
-    CameraIntrinsics,
-    HandState,
-    OperatorHandFrame,
-    TactileFrame,
-)
+from adaptac_collect.contract.samples import ArmState, HandState, TactileFrame
+from retarget.camera import CameraIntrinsics
+from retarget.trackers.types import OperatorHandFrame
 from retarget import rotations
 from retarget.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
 

@@ -392,10 +392,7 @@ class PolicyController(Controller):
                 if planner is None:
                     self._plan_now(obs, tick, extra)
                 else:
-                    planner.submit(obs, tick)
-                    if self.stats.decisions == 0:
-                        # Nothing to execute yet: the first plan is waited for (the rig holds still meanwhile).
-                        self._use(planner.poll(wait=True), tick, extra)
+                    planner.submit(obs, tick)  # until the first plan is ready the ticks pass without an action
         if not self.ensembler.covers(tick):
             if self.stats.decisions:
                 self.stats.starved_ticks += 1

@@ -29,15 +29,7 @@ from adaptac_collect import clock
 from adaptac_collect.contract import codec
 from adaptac_collect.contract import schema
 from adaptac_collect.session.controllers import Command, Controller
-from adaptac_collect.devices.base import (
-    Arm,
-    Camera,
-    DeviceDisconnected,
-    DeviceTimeout,
-    Hand,
-    OperatorHandSource,
-    TactileSensor,
-)
+from adaptac_collect.devices.base import Camera, DeviceDisconnected, DeviceTimeout
 from adaptac_collect.contract.writer import EpisodeWriter, WriterConfig
 from adaptac_collect.devices.rig import RigDevices
 
@@ -275,6 +267,9 @@ class Recorder:
                 self._enqueue(depth_topic, depth, frame.host_time_ns, frame.device_time_ns, depth_counters)
 
     def _control_loop(self) -> None:
+        # The tick sleeps most of the time (a policy plans on its own thread): like the device loops, it asks for
+        # real-time priority, so its period holds while encoders and a planner keep both cores busy.
+        self._note_priority(_raise_thread_priority(self.config.device_realtime_priority))
         period = 1.0 / self.control_rate_hz(self.controller)
         hand_names = self.devices.hand.joint_names if self.devices.hand is not None else ()
         counters = {t: self._counters(t) for t in (schema.TOPIC_HAND_COMMAND, schema.TOPIC_ARM_COMMAND,

@@ -1,0 +1,230 @@
+"""The operator's hand as a device: a video or camera, tracked in a thread (`TrackedOperatorSource`), and the
+images the tracker saw as a recorder camera (`OperatorCamera`); `screen_frame` decides which frames may be followed."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from adaptac_collect import clock
+from adaptac_collect.devices.base import (
+    Camera,
+    CameraIntrinsics,
+    DeviceDisconnected,
+    OperatorHandFrame,
+    OperatorHandSource,
+    RGBDFrame,
+)
+from adaptac_collect.devices.sample_buffer import SampleBuffer
+from adaptac_collect.session.teleop_config import (
+    NS_PER_S,
+    OPERATOR_CAMERA_NAME,
+    STATUS_HELD_OUTSIDE_IMAGE,
+    STATUS_HELD_WRONG_SIDE,
+    OperatorSourceConfig,
+)
+from retarget.config import (
+    WristPoseConfig,
+)
+from retarget.optimizers.online import STATUS_HELD_NAN, STATUS_HELD_UNTRACKED
+from retarget.trackers.base import default_intrinsics
+
+# ---- screening ----------------------------------------------------------------------------------------------------
+def screen_frame(frame: OperatorHandFrame, side: str, image_size: tuple[int, int] | None = None,
+                 min_inside_fraction: float = 0.8) -> tuple[OperatorHandFrame, str | None]:
+    """(frame, None) when the frame can be followed, else (the frame marked tracked=False, the hold status).
+
+    `image_size` (width, height) of the tracking image; taken from `frame.image` when it is attached.
+    """
+    if not frame.tracked:
+        return frame, STATUS_HELD_UNTRACKED
+    if frame.image is not None:
+        image_size = (frame.image.shape[1], frame.image.shape[0])
+    keypoints_2d = np.asarray(frame.keypoints_2d, dtype=np.float64)
+    reason = None
+    if not np.isfinite(frame.keypoints_3d).all():
+        reason = STATUS_HELD_NAN
+    elif frame.handedness and frame.handedness != side:
+        reason = STATUS_HELD_WRONG_SIDE
+    elif image_size is not None:
+        if not np.isfinite(keypoints_2d).all():
+            reason = STATUS_HELD_NAN
+        else:
+            width, height = image_size
+            inside = ((keypoints_2d[:, 0] >= 0) & (keypoints_2d[:, 0] < width)
+                      & (keypoints_2d[:, 1] >= 0) & (keypoints_2d[:, 1] < height))  # fmt: skip
+            if inside.mean() < min_inside_fraction:
+                reason = STATUS_HELD_OUTSIDE_IMAGE
+    if reason is None:
+        return frame, None
+    return dataclasses.replace(frame, tracked=False), reason
+
+
+# ---- the tracked operator source ----------------------------------------------------------------------------------
+class OperatorCamera(Camera):
+    """The operator's camera as a recorder camera (`/camera/operator/color`): the images the tracker saw."""
+
+    def __init__(self, source: TrackedOperatorSource, name: str, intrinsics: CameraIntrinsics,
+                 base_from_camera: np.ndarray, capacity: int):
+        self.name = name
+        self._source = source
+        self._intrinsics = intrinsics
+        self._base_from_camera = np.asarray(base_from_camera, dtype=np.float64)
+        self._buffer = SampleBuffer(capacity, f"operator camera {name!r}", "is the operator source started?")
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intrinsics
+
+    @property
+    def extrinsics_base_from_camera(self) -> np.ndarray:
+        """The teleop calibration (`WristToArmConfig.base_from_camera`): where the wrist mapping puts this camera."""
+        return self._base_from_camera.copy()
+
+    @property
+    def dropped(self) -> int:
+        """Images lost: buffer overflow plus video frames skipped because the tracker was late for them."""
+        return self._buffer.dropped + self._source.late_frames
+
+    def start(self) -> None:
+        self._source.start()
+
+    def read(self, timeout_s: float) -> RGBDFrame:
+        return self._buffer.get(timeout_s)
+
+    def close(self) -> None:
+        # Only this view: the source keeps feeding the controller until the source itself is closed.
+        self._buffer.close(f"operator camera {self.name!r} was closed")
+
+
+class TrackedOperatorSource(OperatorHandSource):
+    """A thread reads a `VideoSource`, tracks each frame and delivers `OperatorHandFrame`s (image attached).
+
+    `read(timeout_s)` returns frames in order; `DeviceTimeout` when none arrived, `DeviceDisconnected` once the video
+    file ended (after the pending frames), the source was closed, or the tracker failed (the reason is in the message
+    and in `error`). `dropped` counts frames lost to a full buffer and frames skipped because tracking was late.
+    The source owns the video and the tracker and closes both.
+    """
+
+    name = "operator"
+
+    def __init__(self, video, tracker, config: OperatorSourceConfig | None = None, *,
+                 intrinsics: CameraIntrinsics | None = None, base_from_camera=None,
+                 camera_name: str = OPERATOR_CAMERA_NAME, on_end: Callable[[], None] | None = None):
+        self.config = config or OperatorSourceConfig()
+        self.video = video
+        self.tracker = tracker
+        # Given intrinsics go to the tracker (metric wrist pose); without them the tracker assumes its default
+        # pinhole, which is then also what the episode's calibration records.
+        self._intrinsics = intrinsics
+        tracker_config = getattr(tracker, "config", None)
+        wrist_cfg = getattr(tracker_config, "wrist_pose", None) or WristPoseConfig()
+        self.camera_intrinsics = intrinsics or default_intrinsics(video.width, video.height, wrist_cfg)
+        base_from_camera = np.eye(4) if base_from_camera is None else np.asarray(base_from_camera, dtype=np.float64)
+        self.camera = OperatorCamera(self, camera_name, self.camera_intrinsics, base_from_camera,
+                                     self.config.camera_buffer_frames)
+        self._frames = SampleBuffer(self.config.buffer_frames, f"operator source {video.source!r}", "is the operator source started?")
+        self._on_end = on_end
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._closed = False
+        self.ended = threading.Event()  # set when no further frames will come (end of file, close, failure)
+        self.end_reason = ""
+        self.error: BaseException | None = None
+        self.frames_read = 0  # frames tracked
+        self.frames_tracked = 0
+        self.late_frames = 0
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.video.width, self.video.height
+
+    @property
+    def dropped(self) -> int:
+        return self._frames.dropped + self.late_frames
+
+    @property
+    def frames_seen(self) -> int:
+        """Video frames gone through: tracked or skipped as late."""
+        return self.frames_read + self.late_frames
+
+    def start(self) -> None:
+        with self._lock:
+            if self._closed:
+                raise DeviceDisconnected(f"operator source {self.video.source!r} is closed; create a new one")
+            if self._thread is not None:
+                return
+            self._thread = threading.Thread(target=self._run, name="operator-tracker", daemon=True)
+            self._thread.start()
+
+    def read(self, timeout_s: float) -> OperatorHandFrame:
+        return self._frames.get(timeout_s)
+
+    def _run(self) -> None:
+        cfg, video = self.config, self.video
+        period_s = 1.0 / video.fps
+        is_file = not video.is_camera
+        wall0 = clock0 = None
+        reason = "closed"
+        try:
+            while not self._stop.is_set():
+                frame = video.read()
+                if frame is None:
+                    reason = f"video file {video.source} ended after {self.frames_seen} frames"
+                    break
+                if cfg.max_frames is not None and frame.index >= cfg.max_frames:
+                    reason = f"reached max_frames={cfg.max_frames} of video {video.source}"
+                    break
+                if is_file:
+                    if wall0 is None:  # the video timeline starts now, on the wall clock and the process clock
+                        wall0 = time.monotonic() - frame.timestamp_ns / NS_PER_S
+                        clock0 = clock.now_ns() - frame.timestamp_ns
+                    if cfg.pace_files:
+                        lag_s = time.monotonic() - (wall0 + frame.timestamp_ns / NS_PER_S)
+                        if lag_s > period_s:
+                            self.late_frames += 1
+                            continue
+                        if lag_s < 0 and self._stop.wait(-lag_s):
+                            break
+                    stamp_ns = clock0 + frame.timestamp_ns
+                else:
+                    stamp_ns = frame.timestamp_ns  # capture time on the process clock
+                received_ns = clock.now_ns()
+                hand = self.tracker.track(frame.rgb, stamp_ns, intrinsics=self._intrinsics)
+                hand.image = frame.rgb
+                self.frames_read += 1
+                self.frames_tracked += int(hand.tracked)
+                self.camera._buffer.put(RGBDFrame(color=frame.rgb, depth=None, host_time_ns=received_ns,
+                                                  device_time_ns=stamp_ns, frame_index=frame.index))
+                self._frames.put(hand)
+        except Exception as exc:  # noqa: BLE001 - surfaced to readers and to `error`
+            self.error = exc
+            reason = f"the operator tracker failed on video {video.source}: {exc!r}"
+        finally:
+            self.end_reason = reason
+            self._frames.finish(reason)
+            self.camera._buffer.finish(reason)
+            self.ended.set()
+            if self._on_end is not None:
+                self._on_end()
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            thread = self._thread
+        self._stop.set()
+        if thread is not None:
+            thread.join(timeout=self.config.thread_join_timeout_s)
+        self._frames.close(f"operator source {self.video.source!r} was closed")
+        self.camera.close()
+        if thread is None or not thread.is_alive():  # never release what the thread may still be using
+            self.video.close()
+            self.tracker.close()
+        self.ended.set()
