@@ -181,10 +181,16 @@ class EpisodeWriter:
         if self._closed:
             return
         self._closed = True
+        # Best effort: on a full disk the last flush and the close fail too; what already reached the disk is what
+        # `repair` recovers, and the caller reports the first error, not these.
         try:
             self._writer.flush()
-        finally:
+        except OSError:
+            pass
+        try:
             self._stream.close()
+        except OSError:
+            pass
 
 
 def publish_without_overwrite(source: Path, target: Path) -> None:

@@ -32,8 +32,13 @@ from adaptac_collect.session.controllers import Command, Controller
 from adaptac_collect.devices.base import Camera, DeviceDisconnected, DeviceTimeout
 from adaptac_collect.contract.writer import EpisodeWriter, WriterConfig
 from adaptac_collect.devices.rig import RigDevices
+from adaptac_collect.errors import AdaptacError
 
 _STOP = object()
+
+
+class RecordingError(AdaptacError, RuntimeError):
+    """The recording had to stop (disk full, no permission); what was recorded is kept for `repair`."""
 
 
 def _raise_thread_priority(realtime_priority: int) -> bool:
@@ -567,7 +572,7 @@ class Recorder:
             self._writer_queue.put(_STOP)
             self._writer_thread.join()
         if self.error is not None:
-            raise RuntimeError(
+            raise RecordingError(
                 f"recording stopped: {self.error}; what was recorded is kept in {self._writer.recording_path} "
                 f"(run `adaptac-collect repair {self._writer.recording_path}`)"
             ) from self.error
