@@ -214,7 +214,7 @@ def register(sub) -> None:
     pre.add_argument("--episodes", nargs="+", metavar="EPISODE", help="episode files")
     pre.add_argument("--dataset", help="curated dataset folder (instead of --episodes)")
     pre.add_argument("--cache-dir", dest="cache_dir", help="dataset cache folder (shared with training)")
-    pre.add_argument("--out", help="encoder file to write (default runs/tactile/encoder.pt)")
+    pre.add_argument("--output", dest="out", metavar="FILE.pt", help="encoder file to write (default runs/tactile/encoder.pt)")
     pre.add_argument("--workspace", help="workspace preset of the camera crop (sim, adaptac_l515)")
     pre.add_argument("--size", dest="model_size", choices=("full", "tiny"), help="GAT widths of the policy size")
     pre.add_argument("--steps", type=int)

@@ -300,7 +300,7 @@ def test_pretrain_tactile_on_the_episodes_gives_an_encoder_the_policy_loads(trai
     encoder = tmp_path / "encoder.pt"
     run(["-m", "adaptac_collect.cli", "pretrain-tactile", "--episodes", *map(str, episodes), "--cache-dir",
          str(trained / "cache"), "--workspace", "sim", "--size", "tiny", "--steps", "150", "--batch-size", "32",
-         "--out", str(encoder), "--set", "eval_every=25", "--set", "data.voxel_size_m=0.02", "--quiet"])
+         "--output", str(encoder), "--set", "eval_every=25", "--set", "data.voxel_size_m=0.02", "--quiet"])
     report = json.loads(Path(str(encoder) + ".json").read_text())
     assert report["frames"]["train"] > 40 and report["kept_step"] > 0
     assert report["val_net_force"] < report["initial_val_net_force"]  # it learned to read the net force

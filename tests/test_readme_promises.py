@@ -266,7 +266,7 @@ def test_tactile_zero_writes_the_rest_offsets(tmp_path):
     board.start(Gen1StreamPlan(cycles=400, truncate_probability=0.0, unplug_after=False, truncate_final_frame=False,
                                constant_readings=True))
     try:
-        result = cli("tactile-zero", "--config", rig, "--frames", "10", "--out", out, timeout=120)
+        result = cli("tactile-zero", "--config", rig, "--frames", "10", "--output", out, timeout=120)
     finally:
         board.close()
     assert str(out) in result.stdout and out.exists()
@@ -278,7 +278,7 @@ def test_tactile_zero_writes_the_rest_offsets(tmp_path):
     assert not offset[:4].any()  # thumb and index pads: not on this board, untouched
     assert offset[4:].any()  # middle and ring: measured from the board's constant rest readings
 
-    result = cli("tactile-zero", "--config", tmp_path / "missing.yaml", "--out", tmp_path / "z.npz", check=False)
+    result = cli("tactile-zero", "--config", tmp_path / "missing.yaml", "--output", tmp_path / "z.npz", check=False)
     assert result.returncode != 0 and "missing.yaml" in result.stderr
 
 
@@ -311,7 +311,7 @@ def test_record_rig_real_with_a_rig_yaml_of_fakes(tmp_path, monkeypatch, capsys)
     out = tmp_path / "real.mcap"
     try:
         code = main(["record", "--rig", "real", "--config", str(rig_yaml), "--duration", "1", "--output", str(out),
-                     "--quiet"])
+                     "--quiet", "--set", "name=bench_set"])  # --set overrides the RIG.yaml's keys
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -320,7 +320,8 @@ def test_record_rig_real_with_a_rig_yaml_of_fakes(tmp_path, monkeypatch, capsys)
     captured = capsys.readouterr()
     assert code == 0, captured.err
     with Episode(out) as episode:
-        assert episode.info.rig == "bench"  # the RIG.yaml name
+        assert episode.info.rig == "bench_set"  # the RIG.yaml's name, overridden by --set
+        assert episode.end_record["pacing"] == "realtime"  # the real rig is never lockstep
         topics = episode.topics()
         for topic in ("/camera/front/color", "/camera/front/depth", "/hand/state", "/arm/state"):
             assert topics[topic].count > 0, topic
@@ -336,3 +337,12 @@ def assert_clean_stop_real(out: Path, stdout: str) -> None:
         for stream in streams:
             assert stream.written == stream.received - stream.dropped, stream.topic
     assert "drops total" in stdout
+
+
+def test_set_and_config_in_the_viewer_commands_name_bad_keys(tmp_path):
+    """--set is honoured everywhere a command has a config: a bad key in `index` and `view` is an error listing the
+    valid ones (and no traceback)."""
+    for command in (["index", str(tmp_path)], ["view", str(tmp_path / "x.mcap"), "--save", str(tmp_path / "x.rrd")]):
+        result = cli(*command, "--set", "no_such_key=1", check=False)
+        assert result.returncode == 1 and "unknown key(s) ['no_such_key']" in result.stderr, result.stderr
+        assert "valid keys are" in result.stderr and "Traceback" not in result.stderr

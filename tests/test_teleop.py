@@ -82,10 +82,10 @@ def test_retarget_keypoints_cli_batch_and_online(tmp_path):
     need_shared(KEYPOINTS_PKL)
     out_batch, out_online = tmp_path / "q_batch.npy", tmp_path / "q_online.npy"
     stdout = run_cli("retarget-keypoints", KEYPOINTS_PKL, "--hand", "right", "--method", "dexpilot",
-                     "--out", out_batch).stdout
+                     "--output", out_batch).stdout
     assert "621 frames" in stdout and "(621, 16)" in stdout and "'0', '1'" in stdout
     run_cli("retarget-keypoints", KEYPOINTS_PKL, "--hand", "right", "--method", "dexpilot", "--online",
-            "--out", out_online)
+            "--output", out_online)
     q_batch, q_online = np.load(out_batch), np.load(out_online)
     assert q_batch.shape == q_online.shape == (621, 16)
     assert within_limits(q_batch) and within_limits(q_online)
@@ -114,15 +114,15 @@ def test_retarget_keypoints_holds_nan_frames():
 
 def test_retarget_keypoints_errors_name_the_file(tmp_path):
     missing = tmp_path / "missing.pkl"
-    result = run_cli("retarget-keypoints", missing, "--out", tmp_path / "q.npy", check=False)
+    result = run_cli("retarget-keypoints", missing, "--output", tmp_path / "q.npy", check=False)
     assert result.returncode == 1 and str(missing) in result.stderr and "does not exist" in result.stderr
     broken = tmp_path / "broken.pkl"
     broken.write_bytes(b"\x80\x04 this is not a pickle")
-    result = run_cli("retarget-keypoints", broken, "--out", tmp_path / "q.npy", check=False)
+    result = run_cli("retarget-keypoints", broken, "--output", tmp_path / "q.npy", check=False)
     assert result.returncode == 1 and str(broken) in result.stderr and "not a readable keypoint pickle" in result.stderr
     good = tmp_path / "good.npy"
     np.save(good, np.zeros((3, 21, 3)))
-    result = run_cli("retarget-keypoints", good, "--out", tmp_path / "q.txt", check=False)
+    result = run_cli("retarget-keypoints", good, "--output", tmp_path / "q.txt", check=False)
     assert result.returncode == 1 and ".npy" in result.stderr
 
 
@@ -132,7 +132,7 @@ def test_retarget_keypoints_errors_name_the_file(tmp_path):
 def test_retarget_video_cli_writes_an_offline_episode(tmp_path):
     need_shared(VIDEO, MODEL)
     path = tmp_path / "offline.mcap"
-    result = run_cli("retarget", VIDEO, "--hand", "right", "--out", path, "--max-frames", VIDEO_FRAMES,
+    result = run_cli("retarget", VIDEO, "--hand", "right", "--output", path, "--max-frames", VIDEO_FRAMES,
                      "--model", MODEL)
     assert f"retargeted {VIDEO_FRAMES} frames" in result.stdout and "/retarget/diagnostics" in result.stdout
     assert "frame/s" in result.stderr  # the tqdm progress bar
@@ -171,7 +171,7 @@ def test_retarget_video_online_matches_the_teleop_retargeter(tmp_path):
     need_shared(VIDEO, MODEL)
     path = tmp_path / "online.mcap"
     frames = 20
-    run_cli("retarget", VIDEO, "--out", path, "--max-frames", frames, "--online", "--method", "vector",
+    run_cli("retarget", VIDEO, "--output", path, "--max-frames", frames, "--online", "--method", "vector",
             "--model", MODEL, "--quiet")
     with Episode(path) as episode:
         hands = [m.message for m in episode.messages(schema.TOPIC_OPERATOR_HAND)]
@@ -187,13 +187,13 @@ def test_retarget_video_online_matches_the_teleop_retargeter(tmp_path):
 def test_undecodable_or_missing_video_gives_a_clear_error(tmp_path):
     broken = tmp_path / "broken.mp4"
     broken.write_bytes(b"definitely not an mp4 file" * 10)
-    for args in (("retarget", broken, "--out", tmp_path / "x.mcap"),
+    for args in (("retarget", broken, "--output", tmp_path / "x.mcap"),
                  ("teleop", "--rig", "sim", "--source", broken, "--out", tmp_path)):
         result = run_cli(*args, check=False)
         assert result.returncode == 1, result.stdout
         assert str(broken) in result.stderr and "cannot open video file" in result.stderr
     missing = tmp_path / "missing.mp4"
-    result = run_cli("retarget", missing, "--out", tmp_path / "x.mcap", check=False)
+    result = run_cli("retarget", missing, "--output", tmp_path / "x.mcap", check=False)
     assert result.returncode == 1 and str(missing) in result.stderr and "does not exist" in result.stderr
     assert not list(tmp_path.glob("*.mcap*"))  # nothing half-written
 

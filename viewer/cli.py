@@ -25,7 +25,8 @@ def cmd_view(args) -> int:
     from viewer.index import CurationError
     from viewer.view import ViewError, show
 
-    config = ViewConfig(web_port=args.port, grpc_port=args.grpc_port)
+    config = _load_config(ViewConfig, args)
+    config = dataclasses.replace(config, web_port=args.port, grpc_port=args.grpc_port)
     if args.full_depth:
         config = dataclasses.replace(config, depth_image_every=1, depth_image_stride=1)
     mode = "save" if args.save else "web" if args.web else "spawn"
@@ -45,7 +46,22 @@ def cmd_view(args) -> int:
 
 
 # ---- index / ls / report ------------------------------------------------------------------------------------------
+def _config_arguments(parser, what: str, example: str) -> None:
+    from adaptac_collect.cli.common import add_set_argument
+
+    parser.add_argument("--config", help=f"YAML/TOML file with {what} fields")
+    add_set_argument(parser, example)
+
+
+def _load_config(cls, args):
+    """The command's config dataclass from --config (YAML/TOML) and --set overrides, as every command takes them."""
+    from adaptac_collect import config_io
+
+    return config_io.load(cls, args.config, args.set)
+
+
 def cmd_index(args) -> int:
+    from viewer.config import IndexConfig
     from viewer.index import CurationError, CurationIndex
 
     def progress(rel: str, status: str) -> None:
@@ -53,7 +69,7 @@ def cmd_index(args) -> int:
             print(f"  {'indexed' if status == 'ok' else status.upper():9s} {rel}", flush=True)
 
     try:
-        with CurationIndex(args.dataset) as index:
+        with CurationIndex(args.dataset, _load_config(IndexConfig, args)) as index:
             report = index.scan(rebuild=args.rebuild, jobs=args.jobs, progress=progress)
             total = len(index.records())
     except CurationError as exc:
@@ -192,6 +208,7 @@ def register(sub) -> None:
     view.add_argument("--no-browser", action="store_true", help="with --web: do not open a browser")
     view.set_defaults(func=cmd_view)
 
+    _config_arguments(view, "ViewConfig in viewer/config.py", "depth_image_every=2")
     index = sub.add_parser("index", help="scan a dataset into its curation index (incremental)",
                            description="Scan every .mcap under DATASET into DATASET/adaptac_index.sqlite: task, "
                                        "operator, duration, rates, drops, skews, quality flags. Unchanged files are "
@@ -200,6 +217,7 @@ def register(sub) -> None:
     index.add_argument("--rebuild", action="store_true", help="re-analyse every episode (labels and trims are kept)")
     index.add_argument("--jobs", type=int, default=1, help="analyse in this many processes (default 1)")
     index.add_argument("--quiet", action="store_true", help="no line per analysed episode")
+    _config_arguments(index, "IndexConfig in viewer/config.py", "quality.max_stamp_skew_ms=10")
     index.set_defaults(func=cmd_index)
 
     label = sub.add_parser("label", help="label episodes success/failure/discard, tag them, note them")
@@ -239,5 +257,5 @@ def register(sub) -> None:
 
     report = sub.add_parser("report", help="write an HTML report of a dataset (durations, labels, forces, drops)")
     report.add_argument("dataset", metavar="DATASET")
-    report.add_argument("--out", metavar="PATH", help="output file (default DATASET/curation_report.html)")
+    report.add_argument("--output", dest="out", metavar="FILE.html", help="output file (default DATASET/curation_report.html)")
     report.set_defaults(func=cmd_report)

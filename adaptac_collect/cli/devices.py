@@ -72,5 +72,5 @@ def register(sub) -> None:
     zero.add_argument("--config", required=True, help="RIG.yaml with a tactile section")
     zero.add_argument("--frames", type=int, default=DEFAULT_ZERO_FRAMES,
                       help=f"frames to average (default {DEFAULT_ZERO_FRAMES})")
-    zero.add_argument("--out", help=f"output .npz (default: the config's zero_offset_file or {DEFAULT_ZERO_FILE})")
+    zero.add_argument("--output", dest="out", metavar="FILE.npz", help=f"output .npz (default: the config's zero_offset_file or {DEFAULT_ZERO_FILE})")
     zero.set_defaults(func=cmd_tactile_zero)

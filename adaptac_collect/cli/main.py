@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser("repair", help="recover an interrupted/damaged recording into a valid episode")
     rep.add_argument("episode", metavar="EPISODE", help="a .mcap.recording left by a killed recorder, or a damaged .mcap")
-    rep.add_argument("--out", help="output path (default: drop .recording, or add .repaired)")
+    rep.add_argument("--output", dest="out", metavar="FILE.mcap",
+                     help="repaired episode file (default: drop .recording, or add .repaired)")
     rep.add_argument("--delete-original", action="store_true", help="delete the damaged file after a verified repair")
     rep.set_defaults(func=cmd_repair)
 

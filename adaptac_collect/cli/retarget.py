@@ -176,8 +176,10 @@ def cmd_retarget(args) -> int:
         video = _open_video(args.video)
     except (FileNotFoundError, ValueError) as exc:
         return fail(str(exc))
-    out = Path(args.out)
-    path = out if out.suffix == EPISODE_SUFFIX else out / f"{Path(args.video).stem}{EPISODE_SUFFIX}"
+    if (args.out is None) == (args.output is None):
+        video.close()
+        return fail("give --out DIR (the episode is named after the video) or --output FILE.mcap")
+    path = Path(args.output) if args.output else Path(args.out) / f"{Path(args.video).stem}{EPISODE_SUFFIX}"
     try:
         tracker = _make_tracker(config)
     except (FileNotFoundError, RuntimeError, ImportError) as exc:
@@ -228,9 +230,9 @@ def cmd_retarget_keypoints(args) -> int:
         return fail(str(exc))
     out = Path(args.out)
     if out.suffix.lower() != ".npy":
-        return fail(f"--out {out}: the joint angles are written as a .npy file; give a path ending in .npy")
+        return fail(f"--output {out}: the joint angles are written as a .npy file; give a path ending in .npy")
     if out.parent and not out.parent.is_dir():
-        return fail(f"--out {out}: folder {out.parent} does not exist")
+        return fail(f"--output {out}: folder {out.parent} does not exist")
     config = RetargetConfig(side=args.hand, mode=args.method)
     tracked = np.isfinite(keypoints).all(axis=(1, 2))
     result = retarget_keypoints(keypoints, config, online=args.online, tracked=tracked)
@@ -281,8 +283,8 @@ def register(sub) -> None:
     retarget.add_argument("video", metavar="VIDEO", help="video file (anything OpenCV decodes, e.g. .mp4)")
     retarget.add_argument("--hand", choices=HAND_SIDES, help="hand side to track and retarget (default from config: "
                           "right)")
-    retarget.add_argument("--out", required=True, metavar="EPISODE",
-                          help="episode path (.mcap), or a folder (the episode is named after the video)")
+    retarget.add_argument("--out", metavar="DIR", help="folder for the episode (named after the video)")
+    retarget.add_argument("--output", metavar="FILE.mcap", help="exact episode file")
     retarget.add_argument("--method", choices=RETARGET_METHODS, default=None,
                           help="retargeting cost (default from config: dexpilot)")
     retarget.add_argument("--online", action="store_true",
@@ -308,5 +310,5 @@ def register(sub) -> None:
     keypoints.add_argument("--method", choices=RETARGET_METHODS, default="dexpilot", help="retargeting cost")
     keypoints.add_argument("--online", action="store_true",
                            help="solve frame by frame with warm start, exactly as teleoperation (default: batch)")
-    keypoints.add_argument("--out", required=True, metavar="Q.npy", help="output .npy path")
+    keypoints.add_argument("--output", dest="out", required=True, metavar="Q.npy", help="output .npy file")
     keypoints.set_defaults(func=cmd_retarget_keypoints)
