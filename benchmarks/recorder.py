@@ -21,6 +21,7 @@ minute reported. Also the simulated rig's real-time factor (physics + 30 Hz came
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -445,6 +446,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--height", type=int, default=720)
     parser.add_argument("--ring", type=int, default=ReplayConfig.ring_frames, help="distinct camera frames replayed")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    parser.add_argument("--background-niceness", type=int, default=RecorderConfig.background_niceness,
+                        help="niceness of the recorder's encoders and writer (RecorderConfig.background_niceness)")
     args = parser.parse_args(argv)
     if not (args.duration > 0 and math.isfinite(args.duration)):
         parser.error("--duration must be a positive number of seconds")
@@ -454,7 +457,9 @@ def main(argv: list[str] | None = None) -> dict:
     print(machine, flush=True)
     config = ReplayConfig(duration_s=args.duration, width=args.width, height=args.height, ring_frames=args.ring)
     with tempfile.TemporaryDirectory() as tmp:
-        results = bench_recorder(config, Path(tmp))
+        recorder_config = dataclasses.replace(RecorderConfig(), background_niceness=args.background_niceness)
+        results = bench_recorder(config, Path(tmp), recorder_config)
+    results["background_niceness"] = args.background_niceness
     results["machine"] = machine
     print()
     print(format_table(results), flush=True)

@@ -46,7 +46,10 @@ pytestmark = pytest.mark.timeout(1500)
 
 
 def run(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "MUJOCO_GL": "egl"}
+    # One intra-op thread: on a 2-core machine with anything else busy, torch's two spinning OpenMP threads wait on
+    # each other at every op (a tiny training step went from 44 ms to ~1 s with one busy core); one thread keeps the
+    # fixtures' cost proportional to the machine's speed.
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     proc = subprocess.run([sys.executable, *args], cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=timeout, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
