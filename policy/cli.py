@@ -222,7 +222,7 @@ def register(sub) -> None:
     pre.add_argument("--device", help="auto, cpu or cuda")
     pre.add_argument("--seed", type=int)
     pre.add_argument("--config", help="YAML/TOML with PretrainConfig fields")
-    pre.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
+    add_set_argument(pre, "steps=500")
     pre.add_argument("--quiet", action="store_true")
     pre.set_defaults(func=cmd_pretrain_tactile)
 

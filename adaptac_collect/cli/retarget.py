@@ -10,7 +10,7 @@ import math
 import sys
 from pathlib import Path
 
-from adaptac_collect.cli.common import add_session_arguments, fail
+from adaptac_collect.cli.common import add_session_arguments, add_set_argument, fail
 
 RETARGET_METHODS = ("dexpilot", "vector", "position")
 HAND_SIDES = ("right", "left")
@@ -270,8 +270,7 @@ def register(sub) -> None:
                         "~/.cache/adaptac/hand_landmarker.task)")
     teleop.add_argument("--config", help="YAML/TOML file with sections sim, recorder, teleop "
                         "(teleop: see adaptac_collect/session/teleop_config.py TeleopConfig)")
-    teleop.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set teleop.wrist_to_arm.position_scale=1.5 (repeatable)")
+    add_set_argument(teleop, "teleop.wrist_to_arm.position_scale=1.5")
     teleop.add_argument("--quiet", action="store_true", help="no progress line")
     teleop.set_defaults(func=cmd_teleop)
 
@@ -295,8 +294,7 @@ def register(sub) -> None:
     retarget.add_argument("--model", help="MediaPipe hand_landmarker.task (default: $ADAPTAC_HAND_LANDMARKER, else "
                           "~/.cache/adaptac/hand_landmarker.task)")
     retarget.add_argument("--config", help="YAML/TOML file with a teleop section (TeleopConfig)")
-    retarget.add_argument("--set", action="append", metavar="KEY=VALUE",
-                          help="override a config value, e.g. --set teleop.retarget.low_pass_alpha=0.5")
+    add_set_argument(retarget, "teleop.retarget.low_pass_alpha=0.5")
     retarget.add_argument("--quiet", action="store_true", help="no progress bar")
     retarget.set_defaults(func=cmd_retarget)
 

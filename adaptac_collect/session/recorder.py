@@ -289,9 +289,6 @@ class Recorder:
                 command = None
             if command is not None:
                 self._send(command, now, hand_names, counters)
-            on_tick = getattr(self.controller, "after_tick", None)
-            if on_tick is not None:
-                on_tick()
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay > 0:

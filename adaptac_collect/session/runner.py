@@ -243,9 +243,6 @@ class SessionRunner:
                 if controller is not None and elapsed >= next_control:
                     now = sim.now_ns()
                     recorder.apply(controller.step(now), now)
-                    after = getattr(controller, "after_tick", None)
-                    if after is not None:
-                        after()
                     next_control += control_ns
                 target = min(next_quantum, next_control if controller is not None else next_quantum)
                 if duration_ns is not None:
