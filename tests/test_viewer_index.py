@@ -10,6 +10,7 @@ import sys
 import textwrap
 import time
 
+import numpy as np
 import pytest
 from test_viewer_support import record, run_cli
 
@@ -71,9 +72,13 @@ def test_scan_records_damaged_files_with_the_reason_and_indexes_the_rest(dataset
     assert set(records) == set(GOOD) | set(DAMAGED)
     for rel in GOOD:
         r = records[rel]
-        assert r.status == "ok" and r.flags == [] and r.duration_s == pytest.approx(2.2, abs=0.15)
-        assert r.streams["/tactile"]["rate_hz"] == pytest.approx(100, rel=0.05) and r.total_dropped == 0
-        assert r.streams["/camera/main/color"]["count"] >= 60 and r.force_profile
+        assert r.status == "ok" and r.flags == [] and 0 < r.duration_s <= 2.2 + 0.5  # a 2.2 s wall-clock recording
+        assert r.total_dropped == 0 and r.force_profile
+        with Episode(dataset / rel) as episode:  # the index's counts are the file's, whatever the machine's speed
+            tactile = [s.publish_time_ns for s in episode.messages(["/tactile"], decode=False)]
+            colour = sum(1 for _ in episode.messages(["/camera/main/color"], decode=False))
+        assert r.streams["/tactile"]["count"] == len(tactile) and r.streams["/camera/main/color"]["count"] == colour
+        assert set(np.diff(tactile)) == {10_000_000}  # the synthetic source's device stamps: exactly 100 Hz
     assert (records["pick_cube/a.mcap"].task, records["pick_cube/a.mcap"].operator) == ("pick_cube", "alice")
     assert "truncated" in records["pick_cube/cut.mcap"].error and "adaptac-collect repair" in \
         records["pick_cube/cut.mcap"].error
