@@ -34,6 +34,7 @@ from adaptac_collect.devices.base import (  # noqa: E402
     TactileFrame,
 )
 from adaptac_collect.sim.config import SimRigConfig  # noqa: E402
+from adaptac_collect.sim.depth_noise import apply_depth_noise  # noqa: E402
 from adaptac_collect.sim.devices import SimArm, SimCamera, SimHand, SimTactile  # noqa: E402
 from adaptac_collect.sim.render import RGBDRenderer  # noqa: E402
 from adaptac_collect.sim.scene import HAND_PREFIX, SceneIndex, build_scene_xml  # noqa: E402
@@ -258,6 +259,7 @@ class SimRig:
             self._renderer = self._make_renderer()
         t0 = time.perf_counter()
         colour, depth = self._renderer.render(self.data)
+        depth = apply_depth_noise(depth, colour, self.config.depth_noise, self.config.seed, self._frame_index)
         self._render_seconds += time.perf_counter() - t0
         self._render_count += 1
         host, device = self._stamps()
@@ -438,6 +440,26 @@ class SimRig:
         b = self.index.object_bodies[name]
         with self._lock:
             return np.concatenate([self.data.xpos[b], self.data.xquat[b]])
+
+    def hinge_angle(self, box_name: str) -> float:
+        """Opening angle (rad) of a hinged box's lid: 0 closed."""
+        if box_name not in self.index.hinge_qpos:
+            raise KeyError(f"no hinged box {box_name!r}; hinged boxes: {sorted(self.index.hinge_qpos)}")
+        with self._lock:
+            return float(self.data.qpos[self.index.hinge_qpos[box_name]])
+
+    def hand_touches(self, name: str) -> bool:
+        """Whether any hand geom is in contact with object (or hinged box) `name` now."""
+        if name not in self.index.object_geoms:
+            raise KeyError(f"no object {name!r}; objects: {sorted(self.index.object_geoms)}")
+        with self._lock:
+            d = self.data
+            ncon = d.ncon
+            if ncon == 0:
+                return False
+            g1, g2 = d.contact.geom1[:ncon], d.contact.geom2[:ncon]
+            on_object = np.isin(g1, self.index.object_geoms[name]) | np.isin(g2, self.index.object_geoms[name])
+            return bool(np.any(on_object & (self._hand_geom[g1] | self._hand_geom[g2])))
 
     def contact_force_on_pad(self, pad_name: str) -> np.ndarray:
         """(3,) world-frame total contact force on one pad, from the current contacts."""

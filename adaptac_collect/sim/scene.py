@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from adaptac_collect.sim.config import SimRigConfig, initial_object_positions
+from adaptac_collect.sim.config import HingedBoxSpec, ObjectSpec, SimRigConfig, initial_object_positions
 from retarget.tactile_layout import PAD_NAMES
 from retarget.hand_model import JOINT_NAMES, LeapHandModel, MjcfOptions
 
@@ -44,14 +44,8 @@ def build_scene_xml(config: SimRigConfig, hand: LeapHandModel) -> str:
     hand_options = MjcfOptions(joint_damping=hcfg.joint_damping_nmsprad, joint_armature=hcfg.joint_armature_kgm2,
                                geom_friction=config.contact_friction)
     positions = initial_object_positions(config)
-    objects = []
-    for spec in config.objects:
-        objects.append(
-            f'    <body name="{spec.name}" pos="{_fmt(positions[spec.name])}">\n'
-            f'      <freejoint name="{spec.name}"/>\n'
-            f'      <geom name="{spec.name}" type="{spec.shape}" size="{_fmt(spec.size)}" mass="{spec.mass:.9g}" '
-            f'rgba="{_fmt(spec.rgba)}" friction="{spec.friction:.9g} 0.005 0.0001" condim="4"/>\n'
-            f"    </body>")
+    objects = [_object_xml(spec, positions[spec.name]) for spec in config.objects]
+    objects += [_hinged_box_xml(spec) for spec in config.hinged_boxes]
     lo, hi = np.array(arm.workspace_min), np.array(arm.workspace_max)
     slides = []
     for k, (name, axis) in enumerate(zip(ARM_SLIDES, ("1 0 0", "0 1 0", "0 0 1"))):
@@ -89,7 +83,7 @@ def build_scene_xml(config: SimRigConfig, hand: LeapHandModel) -> str:
     <geom name="floor" type="plane" pos="0 0 {-FLOOR_BELOW_TABLE_M:.9g}" size="3 3 0.1" rgba="0.45 0.45 0.5 1"
           contype="{WORLD_CONTYPE}" conaffinity="{WORLD_CONTYPE}"/>
     <geom name="{TABLE_GEOM}" type="box" pos="{cx:.9g} {cy:.9g} {-table_hz:.9g}" size="{table_hx:.9g} {table_hy:.9g} {table_hz:.9g}"
-          rgba="0.62 0.5 0.38 1" contype="{WORLD_CONTYPE}" conaffinity="{WORLD_CONTYPE}" friction="{_fmt(config.contact_friction)}"/>
+          rgba="0.62 0.5 0.38 1" contype="{WORLD_CONTYPE}" conaffinity="{WORLD_CONTYPE}" friction="{_fmt(config.table_friction or config.contact_friction)}"/>
     <geom name="robot_pedestal" type="cylinder" pos="0 0 0.03" size="0.06 0.03" rgba="0.85 0.85 0.85 1"
           contype="0" conaffinity="0"/>
     <camera name="{config.camera_name}" pos="{_fmt(config.camera_position)}" xyaxes="{_fmt(right)} {_fmt(up)}"
@@ -116,6 +110,46 @@ def build_scene_xml(config: SimRigConfig, hand: LeapHandModel) -> str:
 """
 
 
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def _object_xml(spec: ObjectSpec, position) -> str:
+    friction = f'friction="{spec.friction:.9g} 0.005 0.0001" condim="4"'
+    geoms = [f'      <geom name="{spec.name}" type="{spec.shape}" size="{_fmt(spec.size)}" mass="{spec.mass:.9g}" '
+             f'rgba="{_fmt(spec.rgba)}" {friction}/>']
+    if spec.handle_size is not None:
+        hx, hy, hz = spec.handle_size
+        geoms.append(f'      <geom name="{spec.name}_handle" type="box" size="{hx:.9g} {hy:.9g} {hz:.9g}" '
+                     f'pos="{spec.size[0] + hx:.9g} 0 0" mass="{0.1 * spec.mass:.9g}" rgba="{_fmt(spec.rgba)}" '
+                     f'{friction}/>')
+    return (f'    <body name="{spec.name}" pos="{_fmt(position)}" quat="{_fmt(_yaw_quat(spec.yaw_rad))}">\n'
+            f'      <freejoint name="{spec.name}"/>\n' + "\n".join(geoms) + "\n    </body>")
+
+
+def _hinged_box_xml(spec: HingedBoxSpec) -> str:
+    """A static base on the table and a lid on a hinge along the base's top edge at local +x."""
+    bx, by, bz = spec.base_size
+    t = spec.lid_thickness
+    tx, ty, tz = spec.tab_size
+    friction = f'friction="{spec.friction:.9g} 0.005 0.0001" condim="4"'
+    x, y = spec.position[0], spec.position[1]
+    return (
+        f'    <body name="{spec.name}" pos="{x:.9g} {y:.9g} 0" quat="{_fmt(_yaw_quat(spec.yaw_rad))}">\n'
+        f'      <geom name="{spec.name}" type="box" size="{bx:.9g} {by:.9g} {bz:.9g}" pos="0 0 {bz:.9g}" '
+        f'rgba="{_fmt(spec.rgba)}" {friction}/>\n'
+        # the lid's frame sits on the hinge line; +y axis: a positive angle lifts the lid's front (local -x) edge
+        f'      <body name="{spec.lid_body}" pos="{bx:.9g} 0 {2 * bz:.9g}">\n'
+        f'        <joint name="{spec.hinge_joint}" type="hinge" axis="0 1 0" range="0 {spec.open_stop_rad:.9g}" '
+        f'damping="{spec.hinge_damping:.9g}" frictionloss="{spec.hinge_friction:.9g}"/>\n'
+        f'        <geom name="{spec.lid_body}" type="box" size="{bx:.9g} {by:.9g} {t:.9g}" pos="{-bx:.9g} 0 {t:.9g}" '
+        f'mass="{spec.lid_mass:.9g}" rgba="{_fmt(spec.lid_rgba)}" {friction}/>\n'
+        f'        <geom name="{spec.name}_tab" type="box" size="{tx:.9g} {ty:.9g} {tz:.9g}" '
+        f'pos="{-2 * bx + tx:.9g} 0 {2 * t + tz:.9g}" mass="{0.1 * spec.lid_mass:.9g}" rgba="{_fmt(spec.lid_rgba)}" '
+        f'{friction}/>\n'
+        f"      </body>\n    </body>")
+
+
 @dataclass
 class SceneIndex:
     """Ids and addresses into the compiled model, looked up once."""
@@ -136,6 +170,9 @@ class SceneIndex:
     object_bodies: dict[str, int]
     object_qpos: dict[str, int]
     camera: int
+    hinge_qpos: dict[str, int]  # hinged box name -> qpos address of its lid's hinge
+    hinge_dof: dict[str, int]
+    object_geoms: dict[str, np.ndarray]  # object or hinged box name -> its geoms (lid and tab included)
 
     @classmethod
     def build(cls, model: mujoco.MjModel, config: SimRigConfig) -> "SceneIndex":
@@ -166,6 +203,12 @@ class SceneIndex:
             object_bodies={o.name: model.body(o.name).id for o in config.objects},
             object_qpos={o.name: int(model.jnt_qposadr[jid(o.name)]) for o in config.objects},
             camera=model.camera(config.camera_name).id,
+            hinge_qpos={b.name: int(model.jnt_qposadr[jid(b.hinge_joint)]) for b in config.hinged_boxes},
+            hinge_dof={b.name: int(model.jnt_dofadr[jid(b.hinge_joint)]) for b in config.hinged_boxes},
+            object_geoms={name: np.flatnonzero(np.isin(model.geom_bodyid, [b for b in range(model.nbody)
+                                                                           if _is_descendant(model, b, body)]))
+                          for name, body in [(o.name, model.body(o.name).id) for o in config.objects]
+                          + [(b.name, model.body(b.name).id) for b in config.hinged_boxes]},
         )
 
 

@@ -43,7 +43,7 @@ class ScriptedOperatorConfig:
             raise ValueError(f"phase_fractions needs {len(PHASES)} non-negative values ({', '.join(PHASES)})")
 
 
-def _smooth(s: float) -> float:
+def smooth(s: float) -> float:
     s = min(max(s, 0.0), 1.0)
     return s * s * (3.0 - 2.0 * s)
 
@@ -86,28 +86,28 @@ class ScriptedOperator:
     def target(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(TCP pose (7,), hand joint targets (16,)) at time t_s."""
         name, s = self.phase(t_s)
-        s = _smooth(s)
+        s = smooth(s)
         home_pose = np.concatenate([self._home[:3], self._home[3:] / np.linalg.norm(self._home[3:])])
 
         def blend(a, b):
             return (1.0 - s) * a + s * b
 
         if name == "reach":
-            pose, hand = _blend_pose(home_pose, self._above, s), self._open
+            pose, hand = blend_pose(home_pose, self._above, s), self._open
         elif name == "descend":
-            pose, hand = _blend_pose(self._above, self._grasp, s), self._open
+            pose, hand = blend_pose(self._above, self._grasp, s), self._open
         elif name == "close":
             pose, hand = self._grasp, blend(self._open, self._closed)
         elif name == "lift":
-            pose, hand = _blend_pose(self._grasp, self._lifted, s), self._closed
+            pose, hand = blend_pose(self._grasp, self._lifted, s), self._closed
         elif name == "open":
             pose, hand = self._lifted, blend(self._closed, self._open)
         else:
-            pose, hand = _blend_pose(self._lifted, home_pose, s), self._open
+            pose, hand = blend_pose(self._lifted, home_pose, s), self._open
         return pose.copy(), np.asarray(hand, dtype=float).copy()
 
 
-def _blend_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+def blend_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     """Linear position, normalised-linear quaternion (shortest arc) interpolation."""
     qa, qb = a[3:], b[3:]
     if qa @ qb < 0:
