@@ -16,6 +16,7 @@ from test_viewer_support import record, run_cli
 
 from adaptac_collect.contract.reader import Episode
 from adaptac_collect.contract.repair import repair
+from mcap_chunks import complete_chunk_messages
 from viewer.index import (
     CurationError,
     CurationIndex,
@@ -82,8 +83,19 @@ def test_scan_records_damaged_files_with_the_reason_and_indexes_the_rest(dataset
     assert (records["pick_cube/a.mcap"].task, records["pick_cube/a.mcap"].operator) == ("pick_cube", "alice")
     assert "truncated" in records["pick_cube/cut.mcap"].error and "adaptac-collect repair" in \
         records["pick_cube/cut.mcap"].error
-    assert "chunk is corrupt" in records["pick_cube/flipped.mcap"].error
-    assert records["pick_cube/flipped.mcap"].task == "pick_cube"  # what could be read is kept
+    # the damaged episode is recorded as damaged with exactly what is lost, topic by topic: the original's counts
+    # minus what the mcap library's own reader gets from the chunks that still pass their CRC
+    flipped = records["pick_cube/flipped.mcap"]
+    with Episode(dataset / GOOD[0]) as original:
+        counts = {t: i.count for t, i in original.topics().items()}
+    readable = complete_chunk_messages(dataset / "pick_cube/flipped.mcap")
+    lost = {t: n - readable.get(t, 0) for t, n in counts.items() if n != readable.get(t, 0)}
+    assert lost and flipped.status == "corrupt" and "damaged chunk" in flipped.error
+    assert f"{sum(lost.values())} of {sum(counts.values())} messages lost" in flipped.error
+    assert {t: s["lost"] for t, s in flipped.streams.items() if s["lost"]} == lost
+    assert {t: s["count"] for t, s in flipped.streams.items() if s["count"]} == readable
+    assert sorted(detail.split(":")[0] for flag, detail in flipped.flags if flag == "lost_messages") == sorted(lost)
+    assert flipped.task == "pick_cube"  # what could be read is kept
     assert "not an MCAP file" in records["pour/notes.mcap"].error and "empty file" in records["pour/empty.mcap"].error
     for rel, status in DAMAGED.items():
         assert records[rel].flags[0][0] == status

@@ -9,7 +9,8 @@ Two kinds of data live in it and never mix:
 
 Concurrency: WAL journal, every write in its own `BEGIN IMMEDIATE` transaction (read-modify-write of tags included)
 and a busy timeout, so two processes labelling at once both land. A damaged episode is recorded with its reason
-(status + a flag) and never stops the scan.
+and what is lost (status `corrupt` + per-topic `lost_messages` flags and counts; `truncated` / `foreign` /
+`unreadable` when it cannot be opened) and never stops the scan.
 
 Every reader honours trims through `trim_for` / `open_curated`; the dataset builder takes `curated_episodes`.
 """
@@ -27,6 +28,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from adaptac_collect.contract.integrity import DamageLog
 from adaptac_collect.contract.reader import (
     CorruptEpisodeError,
     Episode,
@@ -40,6 +42,8 @@ from viewer.quality import ANALYZER_VERSION, analyze
 LABELS = ("success", "failure", "discard")
 UNLABELLED = "unlabelled"
 STATUS_OK = "ok"
+STATUS_CORRUPT = "corrupt"
+FLAG_LOST_MESSAGES = "lost_messages"  # one per topic of a damaged episode: how many of its messages are lost
 INDEX_SCHEMA_VERSION = 1
 
 _SCHEMA = """
@@ -135,7 +139,7 @@ def _status_for(exc: EpisodeError) -> str:
     if isinstance(exc, TruncatedEpisodeError):
         return "truncated"
     if isinstance(exc, CorruptEpisodeError):
-        return "corrupt"
+        return STATUS_CORRUPT
     if isinstance(exc, ForeignFileError):
         return "foreign"
     return "unreadable"
@@ -161,6 +165,13 @@ def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[d
         row.update(episode_id=info.episode_id, task=info.task, operator=info.operator, rig=info.rig,
                    hand_side=info.hand_side, start_time_ns=info.start_time_ns, duration_s=episode.duration_s,
                    complete=int(episode.end_record is not None))
+        # Everything checked once, up front (chunks, message indexes, data CRC, counts against the statistics):
+        # the analysis below reads only what this pass has shown intact.
+        damage = episode.damage_report()
+        if damage.damaged:
+            episode.close()
+            episode = None
+            return _damaged_row(path, row, damage)
         analysis = analyze(episode, quality)
         summary = analysis.summary
         row.update(
@@ -180,12 +191,28 @@ def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[d
     except EpisodeError as exc:
         row.update(status=_status_for(exc), error=exc.problem + (f" — {exc.fix}" if exc.fix else ""))
         flags = [(row["status"], row["error"], None)]
+        if isinstance(exc, CorruptEpisodeError) and episode is not None:
+            return _damaged_row(path, row, episode.damage_report())
     except Exception as exc:  # noqa: BLE001 - a scan must survive any bad file; the reason is stored
         row.update(status="error", error=f"{type(exc).__name__}: {exc}")
         flags = [("error", row["error"], None)]
     finally:
         if episode is not None:
             episode.close()
+    return row, flags
+
+
+def _damaged_row(path: str, row: dict, damage: DamageLog) -> tuple[dict, list[tuple[str, str, float | None]]]:
+    """A damaged episode: status `corrupt`, what is lost (per topic, in `streams_json` and one `lost_messages`
+    flag per topic) and what could still be read; never the quality analysis (it would judge a partial file)."""
+    fix = f"run `adaptac-collect repair {path}` to keep every intact chunk"
+    row.update(status=STATUS_CORRUPT, error=f"{damage.describe()} — {fix}")
+    read = damage.read_in_full or {}
+    row["streams_json"] = json.dumps({t: {"count": read.get(t, 0), "lost": n - read.get(t, 0), "expected": n}
+                                      for t, n in sorted(damage.expected.items())}, sort_keys=True)
+    flags = [(STATUS_CORRUPT, row["error"], float(damage.total_lost))]
+    flags += [(FLAG_LOST_MESSAGES, f"{topic}: {n} of {damage.expected.get(topic, n)} messages lost in damaged "
+                                   f"chunks", float(n)) for topic, n in damage.lost.items()]
     return row, flags
 
 

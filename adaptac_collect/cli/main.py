@@ -49,8 +49,11 @@ def cmd_info(args) -> int:
     status = 0
     for path in args.episodes:
         try:
-            with Episode(path) as episode:
-                print(format_summary(summarize(episode)))
+            with Episode(path, on_damage="skip" if args.skip_damaged else "raise") as episode:
+                summary = summarize(episode)
+                print(format_summary(summary))
+                if summary.damage is not None:
+                    status = EXIT_FAILED  # readable in part: still a failure for scripts
         except EpisodeError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = EXIT_FAILED
@@ -69,9 +72,12 @@ def cmd_repair(args) -> int:
     span = (report.last_ns - report.first_ns) / 1e9 if report.messages else 0.0
     print(f"repaired {report.source} -> {report.output}")
     print(f"  {report.messages} messages over {span:.2f} s kept from {report.chunks_kept} chunks; "
-          f"{report.chunks_dropped} damaged chunks dropped; {report.bytes_unreadable} trailing bytes unreadable")
+          f"{report.chunks_dropped} damaged chunks dropped; {report.bytes_unreadable} bytes unreadable")
+    lost = report.lost
     for topic, count in sorted(report.per_topic.items()):
-        print(f"  {topic:32s} {count}")
+        print(f"  {topic:32s} {count}" + (f"   ({lost[topic]} lost)" if lost and topic in lost else ""))
+    if lost is None:
+        print("  (the original's summary is cut off or damaged: how many messages it held is unknown)")
     for problem in report.problems:
         print(f"  note: {problem}")
     if not args.delete_original:
@@ -104,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser("info", help="topics, rates, counts, drops, duration, worst skew of episodes")
     info.add_argument("episodes", nargs="+", metavar="EPISODE")
+    info.add_argument("--skip-damaged", action="store_true",
+                      help="summarise what a damaged episode still holds and what is lost (exit status 1 still)")
     info.set_defaults(func=cmd_info)
 
     rep = sub.add_parser("repair", help="recover an interrupted/damaged recording into a valid episode")

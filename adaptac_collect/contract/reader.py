@@ -12,23 +12,21 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import struct
-import zlib
 
-import zstandard
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Chunk
 from mcap_protobuf.decoder import DecoderFactory
 
-from adaptac_collect.contract import schema
+from adaptac_collect.contract import integrity, schema
+from adaptac_collect.contract.integrity import MCAP_MAGIC, DamageLog, StructureDamage
 from adaptac_collect.errors import AdaptacError
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-_RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
-_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_RECORD_HEADER = integrity.RECORD_HEADER
+_MESSAGE_HEADER = integrity.MESSAGE_HEADER
+# on_damage: "raise" (the default: any damage is an error) or "skip" (damaged chunks are left out and counted in
+# `Episode.damage`; for tools that report damage, never for training data).
+DAMAGE_MODES = ("raise", "skip")
+_DATA_CRC_BLOCK_BYTES = 1 << 20
 
 
 class EpisodeError(AdaptacError):
@@ -88,8 +86,8 @@ class AlignedSample:
     skew_ns: dict[str, int]
 
 
-def _check_container(path: Path) -> None:
-    """Tell truncated, corrupt and foreign files apart before the MCAP library sees them."""
+def _check_container(path: Path) -> int:
+    """Tell truncated, corrupt and foreign files apart before the MCAP structure is read; returns the size."""
     if not path.exists():
         raise EpisodeError(path, "no such file", "check the path (episodes end in .mcap)")
     if path.is_dir():
@@ -100,14 +98,41 @@ def _check_container(path: Path) -> None:
         if head != MCAP_MAGIC:
             kind = "an empty file" if size == 0 else f"not an MCAP file (starts with {head[:8]!r})"
             raise ForeignFileError(path, kind, "pass an episode recorded by `adaptac-collect record`")
-        f.seek(max(0, size - len(MCAP_MAGIC)))
-        tail = f.read(len(MCAP_MAGIC))
-    if size < 2 * len(MCAP_MAGIC) or tail != MCAP_MAGIC:
+        f.seek(max(0, size - len(MCAP_MAGIC) - integrity.FOOTER_BYTES))
+        end = f.read(len(MCAP_MAGIC) + integrity.FOOTER_BYTES)
+        tail = end[-len(MCAP_MAGIC):]
+        appended = 0 if _is_footer(end) else _bytes_after_footer(f, size)
+    if appended:
+        raise CorruptEpisodeError(path, f"{appended} bytes of something else follow the end of the episode (its "
+                                        f"footer ends at byte {size - appended})", REPAIR_FIX.format(path=path))
+    if size < 2 * len(MCAP_MAGIC) + integrity.FOOTER_BYTES or tail != MCAP_MAGIC:
         raise TruncatedEpisodeError(
             path,
             "the file ends without the MCAP footer: it is truncated (an interrupted recording or an incomplete copy)",
             REPAIR_FIX.format(path=path),
         )
+    return size
+
+
+def _is_footer(end: bytes) -> bool:
+    """Whether `end` is a footer record followed by the closing magic."""
+    if len(end) < integrity.FOOTER_BYTES + len(MCAP_MAGIC) or end[-len(MCAP_MAGIC):] != MCAP_MAGIC:
+        return False
+    opcode, length = _RECORD_HEADER.unpack_from(end, len(end) - len(MCAP_MAGIC) - integrity.FOOTER_BYTES)
+    return opcode == Opcode.FOOTER and length == integrity.FOOTER_BYTES - _RECORD_HEADER.size
+
+
+def _bytes_after_footer(f, size: int) -> int:
+    """How many bytes follow a footer record + closing magic near the end of the file (0: none found)."""
+    window = min(size, integrity.TAIL_SEARCH_BYTES)
+    f.seek(size - window)
+    tail = f.read(window)
+    position = len(tail)
+    while (position := tail.rfind(MCAP_MAGIC, 0, position)) >= integrity.FOOTER_BYTES:
+        opcode, length = _RECORD_HEADER.unpack_from(tail, position - integrity.FOOTER_BYTES)
+        if opcode == Opcode.FOOTER and length == integrity.FOOTER_BYTES - _RECORD_HEADER.size:
+            return len(tail) - position - len(MCAP_MAGIC)
+    return 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,32 +144,24 @@ class _MessageRecord:
     data: bytes
 
 
-def _chunk_messages(chunk: Chunk, validate_crc: bool) -> list[_MessageRecord]:
-    """The message records of one chunk, parsed with struct over the decompressed bytes (the mcap library's
-    generic record reader costs ~10x more per message; schema and channel records come from the summary)."""
-    if chunk.compression == "zstd":
-        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    elif chunk.compression == "":
-        data = bytes(chunk.data)
-    else:  # lz4 and whatever else the library knows
-        from mcap.stream_reader import get_chunk_data_stream
-
-        stream, _ = get_chunk_data_stream(chunk, validate_crc)
-        data = stream.read(chunk.uncompressed_size)
-    if len(data) != chunk.uncompressed_size:
-        raise McapError(f"chunk decompressed to {len(data)} bytes, its header says {chunk.uncompressed_size}")
-    if validate_crc and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise McapError(f"chunk CRC mismatch (expected {chunk.uncompressed_crc:#x})")
+def _chunk_messages(data: bytes) -> list[_MessageRecord]:
+    """The message records of one chunk's uncompressed bytes, parsed with struct (the mcap library's generic record
+    reader costs ~10x more per message; schema and channel records come from the summary)."""
     out = []
     offset, size = 0, len(data)
     message_opcode = Opcode.MESSAGE
+    header_size = _RECORD_HEADER.size
     while offset < size:
+        if offset + header_size > size:
+            raise StructureDamage("a record header in the chunk is cut off")
         opcode, length = _RECORD_HEADER.unpack_from(data, offset)
-        body = offset + _RECORD_HEADER.size
+        body = offset + header_size
         offset = body + length
         if offset > size:
-            raise McapError(f"a record in a chunk runs {offset - size} bytes past the chunk's end")
+            raise StructureDamage(f"a record in the chunk runs {offset - size} bytes past the chunk's end")
         if opcode == message_opcode:
+            if length < _MESSAGE_HEADER.size:
+                raise StructureDamage("a message record in the chunk is shorter than its header")
             channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(data, body)
             out.append(_MessageRecord(channel_id, sequence, log_time, publish_time,
                                       data[body + _MESSAGE_HEADER.size : offset]))
@@ -156,30 +173,54 @@ class Episode:
 
     `trim_s=(start, end)` restricts every read to that window, in seconds from the episode start (the curation
     index stores trims this way; every reader honours them here).
+
+    Damage never passes silently. Opening checks the summary (its CRC, the statistics against the indexes, the
+    indexes against the data section); every chunk a read touches is checked against its index and its CRC; a read
+    of every message matches the per-channel counts of the statistics record. With `on_damage="raise"` (the
+    default) any damage raises CorruptEpisodeError naming the file, the damage and `adaptac-collect repair`; with
+    `on_damage="skip"` damaged chunks are left out and `self.damage` counts them and, after a full read, exactly
+    which messages of which topic are missing.
     """
 
-    def __init__(self, path: os.PathLike | str, trim_s: tuple[float | None, float | None] | None = None):
+    def __init__(self, path: os.PathLike | str, trim_s: tuple[float | None, float | None] | None = None,
+                 on_damage: str = "raise"):
+        if on_damage not in DAMAGE_MODES:
+            raise ValueError(f"on_damage must be one of {DAMAGE_MODES}, got {on_damage!r}")
         self.path = Path(path)
-        _check_container(self.path)
+        self.on_damage = on_damage
+        size = _check_container(self.path)
         self._file = open(self.path, "rb")
         try:
-            self._reader = make_reader(self._file)
-            summary = self._reader.get_summary()
-            if summary is None:
-                raise TruncatedEpisodeError(self.path, "the file has no summary section", REPAIR_FIX.format(path=path))
-            self._summary = summary
-            self.header = self._reader.get_header()
-            self.metadata = {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
-            self._attachments = {a.name: a for a in self._reader.iter_attachments()}
-        except EpisodeError:
+            self._open(size)
+            self.trim_s = trim_s
+            self.window_ns = self._window(trim_s)
+        except BaseException:
             self._file.close()
             raise
-        except (McapError, ValueError, KeyError, OSError, EOFError) as exc:
-            self._file.close()
-            raise CorruptEpisodeError(self.path, f"the MCAP structure is corrupt ({type(exc).__name__}: {exc})",
-                                      REPAIR_FIX.format(path=path)) from exc
+
+    def _damaged(self, problem: str) -> CorruptEpisodeError:
+        return CorruptEpisodeError(self.path, problem, REPAIR_FIX.format(path=self.path))
+
+    def _open(self, size: int) -> None:
+        try:
+            self._layout = integrity.read_layout(self._file, size)
+            summary = integrity.read_summary(self._file, self._layout)
+        except StructureDamage as exc:
+            raise self._damaged(f"the MCAP structure is damaged: {exc}") from exc
+        if summary is None:
+            raise TruncatedEpisodeError(self.path, "the file has no summary section", REPAIR_FIX.format(path=self.path))
+        self._summary = summary
+        self.header = self._layout.header
+        try:
+            self.metadata = {m.name: dict(m.metadata) for m in
+                             (integrity.check_metadata(self._read_extent(i.offset, i.length), i)
+                              for i in summary.metadata_indexes)}
+            self._attachments = {a.name: a for a in
+                                 (integrity.check_attachment(self._read_extent(i.offset, i.length), i)
+                                  for i in summary.attachment_indexes)}
+        except StructureDamage as exc:
+            raise self._damaged(f"the MCAP structure is damaged: {exc}") from exc
         if schema.METADATA_EPISODE not in self.metadata:
-            self._file.close()
             raise ForeignFileError(
                 self.path,
                 f"an MCAP file but not an adaptac episode: it has no '{schema.METADATA_EPISODE}' metadata record "
@@ -189,23 +230,40 @@ class Episode:
         try:
             self.info = schema.EpisodeInfo.from_record(self.metadata[schema.METADATA_EPISODE])
         except (KeyError, ValueError) as exc:
-            self._file.close()
             raise CorruptEpisodeError(self.path, f"the episode metadata record is malformed ({exc})") from exc
         major = self.info.schema_version.split(".")[0]
         if major != str(schema.SCHEMA_MAJOR):
-            self._file.close()
             raise EpisodeError(
                 self.path,
                 f"episode schema version {self.info.schema_version} is not readable by this adaptac "
                 f"(reads {schema.SCHEMA_MAJOR}.x)",
                 "install the adaptac version that recorded it",
             )
+        self.damage = DamageLog()
+        try:
+            integrity.check_summary(summary, self._layout)
+        except StructureDamage as exc:
+            if self.on_damage == "raise":
+                raise self._damaged(f"the file does not account for its own contents: {exc}") from exc
+            self.damage.problems.append(str(exc))
         self._decoders = DecoderFactory()
         stats = summary.statistics
+        for channel_id, count in (stats.channel_message_counts if stats else {}).items():
+            topic = summary.channels[channel_id].topic if channel_id in summary.channels else f"channel {channel_id}"
+            self.damage.expected[topic] = self.damage.expected.get(topic, 0) + count
+        self._chunk_numbers = {c.chunk_start_offset: k for k, c in
+                               enumerate(sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset))}
         self.start_ns = stats.message_start_time if stats and stats.message_count else self.info.start_time_ns
         self.end_ns = stats.message_end_time if stats and stats.message_count else self.start_ns
-        self.trim_s = trim_s
-        self.window_ns = self._window(trim_s)
+        self.damage.total_chunks, self.damage.start_ns = len(self._chunk_numbers), self.start_ns
+
+    def _read_extent(self, offset: int, length: int) -> bytes:
+        """`length` bytes at `offset`, which an index claims lie inside the data section."""
+        if not (self._layout.header_end <= offset and offset + length <= self._layout.data_end):
+            raise StructureDamage(f"an index points at bytes {offset}..{offset + length}, outside the data section "
+                                  f"({self._layout.header_end}..{self._layout.data_end})")
+        self._file.seek(offset)
+        return self._file.read(length)
 
     # ---- metadata ----------------------------------------------------------------------------------------------
     def _window(self, trim_s) -> tuple[int, int]:
@@ -283,12 +341,12 @@ class Episode:
         start_ns: int | None = None,
         end_ns: int | None = None,
         decode: bool = True,
-        validate_crcs: bool = False,
     ) -> Iterator[Sample]:
         """Messages in log-time order within the trim window (and [start_ns, end_ns] if given).
 
-        Damaged chunks raise CorruptEpisodeError (decompression and record parsing catch damage; `validate_crcs`
-        also checks every chunk's CRC, as `verify()` does).
+        Every chunk read is checked (header against the chunk index, CRC, records); a read of every message also
+        checks the per-topic counts against the statistics record. Damage raises CorruptEpisodeError, or with
+        `on_damage="skip"` leaves the chunk out and counts it in `self.damage`.
         """
         if isinstance(topics, str):
             topics = [topics]
@@ -297,9 +355,15 @@ class Episode:
         channels = self._summary.channels
         topic_set = None if topics is None else set(topics)
         wanted = {cid for cid, ch in channels.items() if topic_set is None or ch.topic in topic_set}
+        stats = self._summary.statistics
+        whole = (topic_set is None and stats is not None
+                 and start <= stats.message_start_time and end >= stats.message_end_time)
+        counts: dict[str, int] = {}
         try:
-            for record in self._ordered_records(wanted, start, end, validate_crcs):
+            for record in self._ordered_records(wanted, start, end):
                 channel = channels[record.channel_id]
+                if whole:
+                    counts[channel.topic] = counts.get(channel.topic, 0) + 1
                 if decode:
                     schema_record = self._summary.schemas.get(channel.schema_id)
                     payload = self._decode(schema_record, channel, record)
@@ -308,12 +372,56 @@ class Episode:
                 yield Sample(channel.topic, record.log_time, record.publish_time, payload)
         except EpisodeError:
             raise
-        except Exception as exc:  # McapError, CRC errors, zstd/lz4 errors, struct errors: all mean a damaged chunk
-            raise CorruptEpisodeError(
-                self.path, f"a chunk is corrupt ({type(exc).__name__}: {exc})", REPAIR_FIX.format(path=self.path)
-            ) from exc
+        except Exception as exc:  # McapError, zstd/lz4 errors, struct errors: all mean a damaged chunk
+            raise self._damaged(f"a chunk is corrupt ({type(exc).__name__}: {exc})") from exc
+        if whole:
+            self._account_full_read(counts)
 
-    def _ordered_records(self, channel_ids: set[int], start: int, end: int, validate_crcs: bool) -> Iterator:
+    def _account_full_read(self, counts: dict[str, int]) -> None:
+        """Every message was read: what came back must be what the statistics record counts, topic by topic."""
+        self.damage.read_in_full = {t: counts.get(t, 0) for t in self.damage.expected} | counts
+        if self.damage.lost and self.on_damage == "raise":
+            raise self._damaged(f"a read of every message returned {sum(counts.values())} of "
+                                f"{self.damage.total_expected} messages the statistics record counts "
+                                f"({integrity.format_counts(self.damage.lost)} missing)")
+
+    def _chunk_records(self, index) -> list[_MessageRecord] | None:
+        """The message records of one chunk, checked; None for a damaged chunk when skipping damage."""
+        try:
+            return _chunk_messages(self._checked_chunk_data(index))
+        except StructureDamage as exc:
+            damaged = self._note_damaged_chunk(index, str(exc))
+            if self.on_damage == "raise":
+                raise self._damaged(damaged.describe(len(self._chunk_numbers), self.start_ns)) from exc
+            return None
+
+    def _checked_chunk_data(self, index) -> bytes:
+        """One chunk's uncompressed records, its header checked against its index and its CRC checked."""
+        chunk = integrity.parse_chunk(self._read_extent(index.chunk_start_offset, index.chunk_length),
+                                      file_offset=index.chunk_start_offset)
+        integrity.check_chunk_against_index(chunk, index)
+        return integrity.decompress_chunk(chunk)
+
+    def _note_damaged_chunk(self, index, reason: str) -> integrity.DamagedChunk:
+        held = None
+        try:
+            entries = integrity.message_index_entries(
+                self._read_extent(index.chunk_start_offset + index.chunk_length, index.message_index_length),
+                index.chunk_start_offset + index.chunk_length)
+            channels = self._summary.channels
+            held = {}
+            for channel_id, items in entries.items():
+                topic = channels[channel_id].topic if channel_id in channels else f"channel {channel_id}"
+                held[topic] = held.get(topic, 0) + len(items)
+        except StructureDamage:
+            pass  # the message index records are damaged too: what the chunk held is known after a full read
+        damaged = integrity.DamagedChunk(self._chunk_numbers.get(index.chunk_start_offset, -1),
+                                         index.chunk_start_offset, index.chunk_length, index.message_start_time,
+                                         index.message_end_time, reason, held)
+        self.damage.chunks.setdefault(index.chunk_start_offset, damaged)
+        return damaged
+
+    def _ordered_records(self, channel_ids: set[int], start: int, end: int) -> Iterator:
         """Message records of `channel_ids` in [start, end], in log-time order, one chunk in memory at a time.
 
         Chunks are read in order of their first message; a message is released once no later chunk can hold an
@@ -321,8 +429,12 @@ class Episode:
         this is the reader's hot path (a 60 s episode holds ~30k messages).
         """
         if not self._summary.chunk_indexes:  # an unchunked file: let the library read it linearly
+            if not self._summary.statistics or not self._summary.statistics.message_count:
+                return
             topics = [self._summary.channels[cid].topic for cid in channel_ids]
-            for _, _, record in self._reader.iter_messages(topics=topics, starting_at=start, ending_at=end):
+            self._file.seek(0)
+            for _, _, record in make_reader(self._file).iter_messages(topics=topics, starting_at=start,
+                                                                      ending_at=end):
                 yield record
             return
         chunks = sorted(
@@ -333,9 +445,7 @@ class Episode:
         )
         pending: list = []
         for k, index in enumerate(chunks):
-            self._file.seek(index.chunk_start_offset + 1 + 8)  # past the record's opcode and length
-            chunk = Chunk.read(ReadDataStream(self._file))
-            for record in _chunk_messages(chunk, validate_crcs):
+            for record in self._chunk_records(index) or ():
                 if record.channel_id in channel_ids and start <= record.log_time <= end:
                     pending.append(record)
             horizon = chunks[k + 1].message_start_time if k + 1 < len(chunks) else None
@@ -350,9 +460,82 @@ class Episode:
             yield from pending[:cut]
             del pending[:cut]
 
+    def damage_report(self) -> DamageLog:
+        """Check everything, whatever the trim or damage mode: every chunk (as a read does), each chunk's message
+        index records against its messages, the data section CRC where the writer computed one, and the counts of
+        every topic against the statistics. Never raises for damage: returns what it found."""
+        log = DamageLog(expected=dict(self.damage.expected), problems=list(self.damage.problems),
+                        total_chunks=self.damage.total_chunks, start_ns=self.damage.start_ns)
+        counts: dict[str, int] = {}
+        channels = self._summary.channels
+
+        def count(channel_id: int) -> None:
+            topic = channels[channel_id].topic if channel_id in channels else f"channel {channel_id}"
+            counts[topic] = counts.get(topic, 0) + 1
+
+        if not self._summary.chunk_indexes:
+            for record in self._ordered_records(set(channels), 0, 2**64 - 1):
+                count(record.channel_id)
+        saved, self.damage = self.damage, log
+        try:
+            for index in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                try:
+                    data = self._checked_chunk_data(index)
+                    found: dict[int, list[tuple[int, int]]] = {}
+                    for opcode, body, _ in integrity.chunk_record_spans(data):
+                        if opcode == Opcode.MESSAGE:
+                            channel_id, _, log_time, _ = _MESSAGE_HEADER.unpack_from(data, body)
+                            found.setdefault(channel_id, []).append((log_time, body - _RECORD_HEADER.size))
+                except StructureDamage as exc:
+                    self._note_damaged_chunk(index, str(exc))
+                    continue
+                for channel_id, entries in found.items():
+                    for _ in entries:
+                        count(channel_id)
+                problem = self._message_index_problem(index, found)
+                if problem:
+                    log.problems.append(problem)
+        finally:
+            self.damage = saved
+        log.read_in_full = {t: counts.get(t, 0) for t in log.expected} | counts
+        if self._layout.data_section_crc:
+            crc = 0
+            self._file.seek(0)
+            remaining = self._layout.data_end
+            while remaining > 0:
+                block = self._file.read(min(remaining, _DATA_CRC_BLOCK_BYTES))
+                crc = integrity.fast_crc32(block, crc)
+                remaining -= len(block)
+            if crc != self._layout.data_section_crc:
+                log.problems.append(f"the data section fails its CRC ({crc:#010x}, the Data End record says "
+                                    f"{self._layout.data_section_crc:#010x}): a metadata, attachment or index record "
+                                    f"is damaged")
+        return log
+
+    def _message_index_problem(self, index, found: dict[int, list[tuple[int, int]]]) -> str | None:
+        """Why a readable chunk's message index records disagree with its messages (`found`: channel id ->
+        [(log time, record offset)]), or None."""
+        if not index.message_index_length:
+            return None  # written without message indexes
+        number = self._chunk_numbers.get(index.chunk_start_offset, -1) + 1
+        after = index.chunk_start_offset + index.chunk_length
+        try:
+            indexed = integrity.message_index_entries(self._read_extent(after, index.message_index_length), after)
+        except StructureDamage as exc:
+            return f"the message index records of chunk {number} are damaged: {exc}"
+        if {c: sorted(v) for c, v in indexed.items()} != {c: sorted(v) for c, v in found.items()}:
+            return f"the message index records of chunk {number} do not match its messages"
+        if set(index.message_index_offsets) != set(indexed):
+            return f"the chunk index of chunk {number} lists channels its message index records do not"
+        return None
+
     def verify(self) -> int:
-        """Read and CRC-check every chunk; returns the number of messages. Raises CorruptEpisodeError."""
-        return sum(1 for _ in self.messages(decode=False, validate_crcs=True))
+        """Check the whole file (`damage_report`); returns the number of messages. Raises CorruptEpisodeError naming
+        everything found damaged and what is lost."""
+        log = self.damage_report()
+        if log.damaged:
+            raise self._damaged(log.describe())
+        return sum(log.read_in_full.values())
 
     def aligned(
         self,

@@ -1,24 +1,52 @@
 """Recover an interrupted or damaged recording into a valid episode.
 
-Reads the file record by record (no summary needed), keeps every complete chunk whose CRC checks, the metadata and
-attachments, and writes a fresh, indexed episode beside it. The damaged file is left untouched unless asked otherwise.
+Walks the file record by record (no summary needed) and keeps every chunk that parses and passes its CRC, the
+metadata and the attachments (CRC-checked), then writes a fresh, indexed episode beside it. Where a record is
+unreadable (a bit flip in a length, a zeroed block, a cut) the walk resynchronises on the next record it can prove:
+a chunk found by its header's signature and checked by its CRC, a metadata record of the episode contract, the Data
+End record, or an offset from the file's own summary when that summary passes its CRC (which then also supplies the
+channel definitions a damaged first chunk took with it). The damaged file is left untouched unless asked otherwise.
+
+Every shape of damage gives either a verified episode or an EpisodeError that says why nothing could be recovered.
 """
 
 from __future__ import annotations
 
+import io
+import mmap
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Attachment, AttachmentIndex, Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from adaptac_collect import __version__
-from adaptac_collect.contract import schema
-from adaptac_collect.contract.reader import MCAP_MAGIC, Episode, EpisodeError
-from adaptac_collect.contract.writer import EPISODE_SUFFIX, RECORDING_SUFFIX, EpisodeExistsError, publish_without_overwrite
+from adaptac_collect.contract import integrity, schema
+from adaptac_collect.contract.integrity import MCAP_MAGIC, RECORD_HEADER, U32, U64, StructureDamage
+from adaptac_collect.contract.reader import Episode, EpisodeError
+from adaptac_collect.contract.writer import (
+    EPISODE_SUFFIX,
+    RECORDING_SUFFIX,
+    EpisodeExistsError,
+    WriterConfig,
+    publish_without_overwrite,
+)
+
+NOTHING_TO_RECOVER_FIX = "re-record the episode (keep the damaged file if you need to inspect it)"
+_DATA_OPCODES = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX,
+                           Opcode.METADATA, Opcode.ATTACHMENT, Opcode.DATA_END})
+# Chunk headers found by their compression name: (bytes, distance from the record start).
+_CHUNK_OFFSET_OF_COMPRESSION = RECORD_HEADER.size + integrity.CHUNK_FIXED.size
+_CHUNK_SIGNATURES = tuple((U32.pack(len(name)) + name, _CHUNK_OFFSET_OF_COMPRESSION) for name in (b"zstd", b"lz4"))
+_METADATA_SIGNATURES = tuple((U32.pack(len(n.encode())) + n.encode(), RECORD_HEADER.size)
+                             for n in (schema.METADATA_EPISODE, schema.METADATA_CALIBRATION, schema.METADATA_ROBOT,
+                                       schema.METADATA_EPISODE_END))
+_DATA_END_SIGNATURE = bytes([Opcode.DATA_END]) + U64.pack(4)
+_MAX_PROBLEMS = 50  # the report lists at most this many problems, then a count
+_MAX_METADATA = 1 << 24  # how far a metadata record with a damaged length is looked for
 
 
 @dataclass
@@ -28,12 +56,29 @@ class RepairReport:
     messages: int = 0
     chunks_kept: int = 0
     chunks_dropped: int = 0
-    bytes_unreadable: int = 0  # bytes after the last readable record
-    was_complete: bool = False
+    bytes_unreadable: int = 0  # bytes of damaged records and of stretches no record could be read from
+    was_complete: bool = False  # the walk reached the Data End record
     per_topic: dict[str, int] = field(default_factory=dict)
     first_ns: int = 0
     last_ns: int = 0
     problems: list[str] = field(default_factory=list)
+    messages_unattributed: int = 0  # messages whose channel definition was lost with a damaged chunk
+    expected: dict[str, int] | None = None  # per topic, from the file's own statistics when its summary is intact
+
+    @property
+    def lost(self) -> dict[str, int] | None:
+        """Messages per topic the original held but the repair could not keep (None: the original's counts are
+        unknown, its summary being cut off or damaged)."""
+        if self.expected is None:
+            return None
+        return {t: n - self.per_topic.get(t, 0) for t, n in sorted(self.expected.items())
+                if n > self.per_topic.get(t, 0)}
+
+    def note(self, problem: str) -> None:
+        if len(self.problems) < _MAX_PROBLEMS:
+            self.problems.append(problem)
+        elif len(self.problems) == _MAX_PROBLEMS:
+            self.problems.append("(more problems not listed)")
 
 
 def default_output_for(source: Path) -> Path:
@@ -44,22 +89,246 @@ def default_output_for(source: Path) -> Path:
     return source.with_name(stem + ".repaired" + EPISODE_SUFFIX)
 
 
-class _CountingFile:
-    """Tracks how far the stream reader got, to report the unreadable tail."""
+@dataclass
+class _Hints:
+    """What a CRC-valid summary of the damaged file tells: record offsets to resynchronise on, channel
+    definitions, and how many messages each topic should have."""
 
-    def __init__(self, f):
-        self._f = f
-        self.position = 0
+    offsets: list[int] = field(default_factory=list)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    expected: dict[str, int] | None = None
 
-    def read(self, n=-1):
-        data = self._f.read(n)
-        self.position += len(data)
-        return data
 
-    def readinto(self, buffer):
-        n = self._f.readinto(buffer)
-        self.position += n or 0
-        return n
+def _summary_hints(f, size: int) -> _Hints:
+    try:
+        layout = integrity.read_layout(f, size)
+        if not layout.summary_start or not layout.summary_crc:
+            return _Hints()  # a summary without a CRC cannot be trusted in a damaged file
+        summary = integrity.read_summary(f, layout)
+    except (StructureDamage, OSError, ValueError):
+        return _Hints()
+    offsets = sorted({c.chunk_start_offset for c in summary.chunk_indexes}
+                     | {m.offset for m in summary.metadata_indexes} | {a.offset for a in summary.attachment_indexes}
+                     | {layout.data_end})
+    expected = None
+    if summary.statistics is not None:
+        expected = {}
+        for channel_id, n in summary.statistics.channel_message_counts.items():
+            if channel_id in summary.channels:
+                topic = summary.channels[channel_id].topic
+                expected[topic] = expected.get(topic, 0) + n
+    return _Hints(offsets, dict(summary.schemas), dict(summary.channels), expected)
+
+
+class _Salvage:
+    """Walks the damaged bytes and writes what survives to `writer`."""
+
+    def __init__(self, buf, size: int, writer: Writer, report: RepairReport, hints: _Hints):
+        self.buf, self.size, self.writer, self.report, self.hints = buf, size, writer, report, hints
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.schema_ids: dict[int, int] = {}
+        self.channel_ids: dict[int, int] = {}
+        self.metadata_names: set[str] = set()
+
+    # ---- finding the next record after damage -----------------------------------------------------------------
+    def resync(self, after: int) -> int:
+        """The first position past `after` where a record provably starts (the file's size when none does)."""
+        candidates = [o for o in self.hints.offsets if o > after][:1]
+        for signature, distance in _CHUNK_SIGNATURES:
+            candidates += self._signature_hit(signature, distance, after, Opcode.CHUNK)
+        for signature, distance in _METADATA_SIGNATURES:
+            candidates += self._signature_hit(signature, distance, after, Opcode.METADATA)
+        candidates += self._signature_hit(_DATA_END_SIGNATURE, 0, after, Opcode.DATA_END)
+        return min(candidates, default=self.size)
+
+    def _signature_hit(self, signature: bytes, distance: int, after: int, opcode: int) -> list[int]:
+        search_from = after + 1 + distance
+        while (hit := self.buf.find(signature, search_from)) >= 0:
+            start = hit - distance
+            if self.buf[start] == opcode and self._fits(start):
+                return [start]
+            search_from = hit + 1
+        return []
+
+    def _fits(self, position: int) -> bool:
+        if position + RECORD_HEADER.size > self.size:
+            return False
+        opcode, length = RECORD_HEADER.unpack_from(self.buf, position)
+        return opcode in _DATA_OPCODES and position + RECORD_HEADER.size + length <= self.size
+
+    def skip_to(self, position: int, target: int, why: str) -> int:
+        self.report.bytes_unreadable += target - position
+        self.report.note(f"bytes {position}..{target} unreadable ({why})")
+        return target
+
+    # ---- the walk ---------------------------------------------------------------------------------------------
+    def walk(self, start: int) -> None:
+        position = start
+        while position < self.size:
+            if not self._fits(position):
+                if self.buf[position : position + RECORD_HEADER.size] and self.buf[position] == Opcode.FOOTER:
+                    break  # a file without a Data End record but with a footer: done
+                position = self.skip_to(position, self.resync(position), "no record starts there")
+                continue
+            opcode, length = RECORD_HEADER.unpack_from(self.buf, position)
+            end = position + RECORD_HEADER.size + length
+            if opcode == Opcode.DATA_END:
+                self.report.was_complete = True
+                return
+            try:
+                end = self._take(opcode, position, end)
+            except StructureDamage as exc:
+                if opcode == Opcode.CHUNK:
+                    self.report.chunks_dropped += 1
+                # Trust the record's length only when a record provably follows it (else the length itself may be
+                # what the damage hit).
+                target = end if self._fits(end) or end == self.size else self.resync(position)
+                position = self.skip_to(position, target, f"a damaged {Opcode(opcode).name.lower()} record: {exc}")
+                continue
+            position = end
+
+    def _take(self, opcode: int, position: int, end: int) -> int:
+        """Keep the record at `position`; returns where it ends (a metadata record's own fields can prove a
+        damaged length wrong)."""
+        body = self.buf[position + RECORD_HEADER.size : end]
+        if opcode == Opcode.CHUNK:
+            data = integrity.decompress_chunk(integrity.parse_chunk(self.buf[position:end]))
+            inner = [(op, data[b:e]) for op, b, e in integrity.chunk_record_spans(data)]
+            parsed = [(op, self._parse_inner(op, content)) for op, content in inner]
+            self.report.chunks_kept += 1
+            for op, record in parsed:
+                self._record(op, record)
+        elif opcode == Opcode.METADATA:
+            record, end = self._metadata(position, end)
+            self._record(opcode, record)
+        elif opcode == Opcode.ATTACHMENT:
+            raw = self.buf[position:end]
+            self._record(opcode, integrity.check_attachment(
+                raw, AttachmentIndex(offset=position, length=len(raw), log_time=0, create_time=0, data_size=0,
+                                     name=_attachment_name(raw), media_type="")))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):  # an unchunked writer's records
+            self._record(opcode, self._parse_inner(opcode, body))
+        # message index records are rebuilt by the writer; nothing else belongs in the data section
+        return end
+
+    def _metadata(self, position: int, end: int) -> tuple[Metadata, int]:
+        """A metadata record, or one whose length field is damaged but whose fields end where a record provably
+        starts."""
+        body_start = position + RECORD_HEADER.size
+        try:
+            return integrity.parse_record(Metadata, self.buf[body_start:end], f"the metadata record at byte "
+                                                                               f"{position}", exact=True), end
+        except StructureDamage:
+            stream = ReadDataStream(io.BytesIO(self.buf[body_start : min(self.size, body_start + _MAX_METADATA)]))
+            try:
+                record = Metadata.read(stream)
+            except Exception as exc:  # noqa: BLE001 - a damaged record in any way
+                raise StructureDamage(f"the metadata record at byte {position} does not parse ({exc})") from exc
+            true_end = body_start + stream.count
+            if not self._fits(true_end):
+                raise
+            self.report.note(f"the metadata record '{record.name}' at byte {position} has a damaged length field "
+                             f"(kept: its fields end at byte {true_end}, where the next record starts)")
+            return record, true_end
+
+    @staticmethod
+    def _parse_inner(opcode: int, content: bytes):
+        if opcode == Opcode.MESSAGE:
+            try:
+                return Message.read(ReadDataStream(io.BytesIO(content)), len(content))
+            except Exception as exc:  # noqa: BLE001 - a damaged record in any way
+                raise StructureDamage(f"a message record does not parse ({exc})") from exc
+        record_type = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel}.get(opcode)
+        return integrity.parse_record(record_type, content, "a record") if record_type else None
+
+    # ---- writing what survived --------------------------------------------------------------------------------
+    def _record(self, opcode: int, record) -> None:
+        if isinstance(record, Schema):
+            self.schemas.setdefault(record.id, record)
+        elif isinstance(record, Channel):
+            self.channels.setdefault(record.id, record)
+        elif isinstance(record, Message):
+            self._message(record)
+        elif isinstance(record, Metadata):
+            if record.name in self.metadata_names:
+                self.report.note(f"a second metadata record '{record.name}' ignored")
+                return
+            self.metadata_names.add(record.name)
+            self.writer.add_metadata(record.name, record.metadata)
+        elif isinstance(record, Attachment):
+            self.writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type,
+                                       record.data)
+
+    def _output_channel(self, channel_id: int) -> int | None:
+        if channel_id in self.channel_ids:
+            return self.channel_ids[channel_id]
+        channel = self.channels.get(channel_id) or self.hints.channels.get(channel_id)
+        if channel is None:
+            return None
+        schema_id = 0
+        if channel.schema_id:
+            if channel.schema_id not in self.schema_ids:
+                record = self.schemas.get(channel.schema_id) or self.hints.schemas.get(channel.schema_id)
+                if record is None:
+                    return None
+                self.schema_ids[channel.schema_id] = self.writer.register_schema(record.name, record.encoding,
+                                                                                 record.data)
+            schema_id = self.schema_ids[channel.schema_id]
+        self.channels[channel_id] = channel
+        self.channel_ids[channel_id] = self.writer.register_channel(channel.topic, channel.message_encoding,
+                                                                    schema_id, channel.metadata)
+        return self.channel_ids[channel_id]
+
+    def _message(self, record: Message) -> None:
+        report = self.report
+        channel = self._output_channel(record.channel_id)
+        if channel is None:
+            if not report.messages_unattributed:
+                report.note(f"messages on channel {record.channel_id}, whose definition was lost with a damaged "
+                            f"chunk, dropped")
+            report.messages_unattributed += 1
+            return
+        self.writer.add_message(channel, record.log_time, record.data, record.publish_time, record.sequence)
+        topic = self.channels[record.channel_id].topic
+        report.per_topic[topic] = report.per_topic.get(topic, 0) + 1
+        report.messages += 1
+        report.first_ns = record.log_time if report.messages == 1 else min(report.first_ns, record.log_time)
+        report.last_ns = max(report.last_ns, record.log_time)
+
+
+def _attachment_name(raw: bytes) -> str:
+    """The name field of an attachment record (for the CRC check's error message; checked again by parsing)."""
+    at = RECORD_HEADER.size + 16
+    try:
+        (length,) = U32.unpack_from(raw, at)
+        return bytes(raw[at + 4 : at + 4 + length]).decode()
+    except Exception:  # noqa: BLE001 - struct or unicode errors: a damaged record
+        raise StructureDamage("the attachment's name does not parse") from None
+
+
+def _header(buf, size: int, source: Path):
+    """(profile, where the data section starts) from the header record; a damaged header costs only its profile."""
+    start = len(MCAP_MAGIC)
+    if size < start + RECORD_HEADER.size:
+        raise EpisodeError(source, f"the file is cut inside its MCAP header ({size} bytes): nothing was recorded "
+                                   f"past it, there is nothing to recover", NOTHING_TO_RECOVER_FIX)
+    opcode, length = RECORD_HEADER.unpack_from(buf, start)
+    end = start + RECORD_HEADER.size + length
+    if opcode == Opcode.HEADER and end <= size:
+        try:
+            from mcap.records import Header
+
+            header = integrity.parse_record(Header, buf[start + RECORD_HEADER.size : end], "the header record",
+                                            exact=True)
+            return header.profile, end
+        except StructureDamage:
+            pass
+    if opcode == Opcode.HEADER and end > size and size < 4096:
+        raise EpisodeError(source, f"the file is cut inside its MCAP header ({size} bytes): nothing was recorded "
+                                   f"past it, there is nothing to recover", NOTHING_TO_RECOVER_FIX)
+    return "", None
 
 
 def repair(source: os.PathLike | str, output: os.PathLike | str | None = None,
@@ -67,91 +336,59 @@ def repair(source: os.PathLike | str, output: os.PathLike | str | None = None,
     source = Path(source)
     if not source.exists():
         raise EpisodeError(source, "no such file", "check the path")
+    if source.is_dir():
+        raise EpisodeError(source, "is a directory, not an episode file", "pass the episode's .mcap or "
+                                                                          ".mcap.recording file")
     output = Path(output) if output is not None else default_output_for(source)
     if output.exists():
         raise EpisodeExistsError(f"{output} exists; repair never overwrites an episode — pass --out elsewhere")
+    size = source.stat().st_size
+    if size == 0:
+        raise EpisodeError(source, "an empty file: nothing was ever written to it, there is nothing to recover",
+                           NOTHING_TO_RECOVER_FIX)
     with open(source, "rb") as f:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise EpisodeError(source, "not an MCAP file (bad magic); there is nothing to recover",
                                "pass the episode's .mcap or .mcap.recording file")
-    report = RepairReport(source=source, output=output)
-    size = source.stat().st_size
+        hints = _summary_hints(f, size)
+    report = RepairReport(source=source, output=output, expected=hints.expected)
     temporary = output.with_name(output.name + ".repairing")
-    with open(source, "rb") as raw, open(temporary, "xb") as out:
-        counting = _CountingFile(raw)
-        writer = Writer(out, compression=CompressionType.ZSTD)
-        header_seen = False
-        schema_ids: dict[int, int] = {}
-        channel_ids: dict[int, int] = {}
-        channels: dict[int, Channel] = {}
-        pending_schemas: dict[int, Schema] = {}
-        last_good = 0
-
-        def take(record) -> None:
-            nonlocal header_seen
-            if isinstance(record, Schema):
-                pending_schemas[record.id] = record
-                if record.id not in schema_ids and record.id != 0:
-                    schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-            elif isinstance(record, Channel):
-                if record.id not in channel_ids:
-                    channels[record.id] = record
-                    channel_ids[record.id] = writer.register_channel(
-                        record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0), record.metadata
-                    )
-            elif isinstance(record, Message):
-                if record.channel_id not in channel_ids:
-                    report.problems.append(f"message on unknown channel {record.channel_id} dropped")
-                    return
-                writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
-                                   record.publish_time, record.sequence)
-                topic = channels[record.channel_id].topic
-                report.per_topic[topic] = report.per_topic.get(topic, 0) + 1
-                report.messages += 1
-                report.first_ns = record.log_time if not report.first_ns else min(report.first_ns, record.log_time)
-                report.last_ns = max(report.last_ns, record.log_time)
-            elif isinstance(record, Metadata):
-                writer.add_metadata(record.name, record.metadata)
-            elif isinstance(record, Attachment):
-                writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type,
-                                      record.data)
-
-        try:
-            for record in StreamReader(counting, emit_chunks=True, record_size_limit=size).records:
-                if isinstance(record, Header):
-                    writer.start(profile=record.profile or schema.MCAP_PROFILE,
-                                 library=f"adaptac {__version__} (repaired)")
-                    header_seen = True
-                elif isinstance(record, Chunk):
-                    try:
-                        inner = breakup_chunk(record, validate_crc=True)
-                    except Exception as exc:  # bad CRC or undecompressible: skip this chunk, keep the rest
-                        report.chunks_dropped += 1
-                        report.problems.append(f"chunk at log time {record.message_start_time} dropped: {exc}")
-                        continue
-                    report.chunks_kept += 1
-                    for item in inner:
-                        take(item)
-                elif isinstance(record, (DataEnd, Footer)):
-                    report.was_complete = True
-                    break
-                else:
-                    take(record)
-                last_good = counting.position
-        except (McapError, EOFError, ValueError, OSError, KeyError) as exc:
-            report.problems.append(f"stopped reading at byte {last_good} of {size}: {type(exc).__name__}: {exc}")
-        if not header_seen:
-            out.close()
-            temporary.unlink()
-            raise EpisodeError(source, "the MCAP header itself is unreadable; nothing can be recovered")
-        report.bytes_unreadable = 0 if report.was_complete else size - last_good
-        writer.finish()
-    publish_without_overwrite(temporary, output)
+    try:
+        _salvage(source, size, temporary, report, hints)
+        publish_without_overwrite(temporary, output)
+    finally:
+        temporary.unlink(missing_ok=True)
     try:
         with Episode(output) as episode:
             episode.verify()
-    except EpisodeError:
-        raise
+    except EpisodeError as exc:
+        output.unlink()
+        raise EpisodeError(source, f"the records that survive do not form a readable episode ({exc.problem}); "
+                                   f"nothing was kept", NOTHING_TO_RECOVER_FIX) from exc
     if delete_source:
         source.unlink()
     return report
+
+
+def _salvage(source: Path, size: int, temporary: Path, report: RepairReport, hints: _Hints) -> None:
+    with open(source, "rb") as raw, mmap.mmap(raw.fileno(), 0, access=mmap.ACCESS_READ) as buf, \
+            open(temporary, "xb") as out:
+        profile, data_start = _header(buf, size, source)
+        writer = Writer(out, chunk_size=WriterConfig().chunk_size_bytes, compression=CompressionType.ZSTD,
+                        enable_data_crcs=True)
+        writer.start(profile=profile or schema.MCAP_PROFILE, library=f"adaptac {__version__} (repaired)")
+        salvage = _Salvage(buf, size, writer, report, hints)
+        if data_start is None:
+            report.note("the MCAP header record is damaged")
+            data_start = salvage.skip_to(len(MCAP_MAGIC), salvage.resync(len(MCAP_MAGIC)), "a damaged header")
+        salvage.walk(data_start)
+        if schema.METADATA_EPISODE not in salvage.metadata_names:
+            what = (f"{report.messages} messages survive, but " if report.messages else "")
+            raise EpisodeError(source, f"{what}no '{schema.METADATA_EPISODE}' metadata record does: it is damaged, "
+                                       f"or this MCAP file is not an adaptac episode; nothing can be recovered as an "
+                                       f"episode", "pass an episode recorded by `adaptac-collect record`")
+        if not report.messages:
+            raise EpisodeError(source, f"no message survives ({report.chunks_dropped} damaged chunk(s), "
+                                       f"{report.bytes_unreadable} of {size} bytes unreadable): there is nothing to "
+                                       f"recover", NOTHING_TO_RECOVER_FIX)
+        writer.finish()

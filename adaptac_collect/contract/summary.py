@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from adaptac_collect.contract import schema
+from adaptac_collect.contract.integrity import DamageLog
 from adaptac_collect.contract.reader import Episode
 
 SUMMARY_ALIGNMENT_RATE_HZ = 5.0  # the policy's rate: the skew a dataset built from this episode would see
@@ -36,6 +37,7 @@ class EpisodeSummary:
     complete: bool = True  # has the end record of a clean stop
     pacing: str = ""  # lockstep (sim time) or realtime, from the end record
     real_time_factor: str = ""  # lockstep: sim seconds per wall second the recording ran at
+    damage: DamageLog | None = None  # what is lost, when the episode was read with on_damage="skip" and is damaged
 
     @property
     def worst_align_skew_ms(self) -> float:
@@ -92,6 +94,8 @@ def summarize(episode: Episode, alignment_rate_hz: float = SUMMARY_ALIGNMENT_RAT
             align_skew_max_ms=align_max.get(topic, 0) / 1e6,
         )
     summary.total_dropped = sum(drops.values())
+    if episode.damage.damaged:
+        summary.damage = episode.damage
     sensor_skews = [summary.topics[t].stamp_skew_max_ms for t in sensor_topics]
     summary.inter_stream_skew_ms = max(sensor_skews, default=0.0)
     return summary
@@ -118,6 +122,9 @@ def format_summary(summary: EpisodeSummary) -> str:
         f"drops total {summary.total_dropped}   worst stamp skew {summary.inter_stream_skew_ms:.2f} ms   "
         f"worst 5 Hz alignment skew {summary.worst_align_skew_ms:.1f} ms",
     ]
+    if summary.damage is not None:
+        lines.append(f"DAMAGED: {summary.damage.describe()}; the counts above are what could be read — run "
+                     f"`adaptac-collect repair {summary.path}`")
     if summary.disconnected:
         lines.append(f"DISCONNECTED during recording: {', '.join(summary.disconnected)}")
     for topic, error in summary.errors.items():
