@@ -91,6 +91,30 @@ _DERIVED = ("size", "mtime_ns", "sha256", "status", "error", "episode_id", "task
             "force_profile_json", "analyzer_version", "indexed_at")
 
 
+# ---- labels from the sim rig's task check ------------------------------------------------------------------------
+TASK_OUTCOME_KEY = "task_outcome"  # end-record key: JSON {"task", "success", "detail", "steps"}
+TASK_CHECK_LABELLER = "task-check"
+
+
+def _label_from_task_check(db, rel: str, outcome_json: str | None) -> None:
+    """An episode whose end record carries a task check's outcome gets that label (success/failure) while its
+    curation label is unset; a person's label, once given, always wins."""
+    if not outcome_json:
+        return
+    try:
+        outcome = json.loads(outcome_json)
+        success = outcome["success"]
+    except (ValueError, TypeError, KeyError):
+        return  # an outcome this index cannot read labels nothing
+    if not isinstance(success, bool):
+        return
+    note = f"task check: {outcome.get('detail', '')}".strip()
+    db.execute("INSERT INTO curation (path, label, note, updated_at, updated_by) VALUES (?, ?, ?, ?, ?) "
+               "ON CONFLICT(path) DO UPDATE SET label = excluded.label, note = COALESCE(curation.note, excluded.note), "
+               "updated_at = excluded.updated_at, updated_by = excluded.updated_by WHERE curation.label IS NULL",
+               (rel, "success" if success else "failure", note, time.time(), TASK_CHECK_LABELLER))
+
+
 class CurationError(Exception):
     """A curation request cannot be carried out; the message says why and what to do."""
 
@@ -165,6 +189,7 @@ def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[d
         row.update(episode_id=info.episode_id, task=info.task, operator=info.operator, rig=info.rig,
                    hand_side=info.hand_side, start_time_ns=info.start_time_ns, duration_s=episode.duration_s,
                    complete=int(episode.end_record is not None))
+        row[TASK_OUTCOME_KEY] = (episode.end_record or {}).get(TASK_OUTCOME_KEY)
         # Everything checked once, up front (chunks, message indexes, data CRC, counts against the statistics):
         # the analysis below reads only what this pass has shown intact.
         damage = episode.damage_report()
@@ -396,6 +421,7 @@ class CurationIndex:
             db.execute("DELETE FROM flags WHERE path = ?", (rel,))
             db.executemany("INSERT INTO flags (path, flag, detail, value) VALUES (?, ?, ?, ?)",
                            [(rel, name, detail, value) for name, detail, value in flags])
+            _label_from_task_check(db, rel, row.get(TASK_OUTCOME_KEY))
         if row["status"] != STATUS_OK:
             report.damaged.append((rel, row["status"], row["error"]))
         if progress is not None:

@@ -18,7 +18,7 @@ from adaptac_collect.cli.common import (
 
 # ---- record -------------------------------------------------------------------------------------------------------
 def cmd_record(args) -> int:
-    from adaptac_collect.session.record_config import build_recording_rig, load_record_config
+    from adaptac_collect.session.record_config import build_recording_rig, default_duration_s, load_record_config
     from adaptac_collect.session.runner import EpisodeSetup, SessionConfig, SessionRunner
 
     # With --rig real, --config is the RIG.yaml itself and --set overrides its keys.
@@ -30,8 +30,11 @@ def cmd_record(args) -> int:
     def build(index: int) -> EpisodeSetup:
         rig, controller = build_recording_rig(args.rig, config.for_episode(index), replay_source=args.source,
                                               real_rig_file=args.config if real else None,
-                                              real_overrides=args.set if real else None)
+                                              real_overrides=args.set if real else None, task=args.task)
         return EpisodeSetup(rig, controller)
+
+    if args.duration is None:  # a sim task runs until its expert is done (at most its step limit)
+        args.duration = default_duration_s(args.rig, args.task)
 
     runner = SessionRunner(build, task=args.task, operator=args.operator, recorder_config=config.recorder,
                            config=SessionConfig(episodes=args.episodes, duration_s=args.duration, pacing=args.pacing),
@@ -97,9 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--rig", choices=("sim", "synthetic", "replay", "real"), default="sim",
                         help="sim: MuJoCo rig with a scripted operator (default); synthetic: test patterns; "
                              "replay: re-record an episode (--source); real: hardware (--config RIG.yaml)")
-    record.add_argument("--task", default="demo", help="task name (also the sub-folder of --out)")
+    record.add_argument("--task", default="demo", help="task name (also the sub-folder of --out); on the sim rig the "
+                        "sim task: open_box, reorient, flip, pick_cube (demo: the pick demonstration)")
     record.add_argument("--operator", default="unknown", help="who demonstrates")
     add_session_arguments(record, duration=10.0)
+    record.set_defaults(duration=None)  # None: 10 s, or a sim task's own limit (the episode ends with its expert)
     record.add_argument("--hand", choices=("right", "left"), help="hand side (default from config: right)")
     record.add_argument("--config", help="YAML/TOML file with sections sim, synthetic, replay, recorder; "
                         "with --rig real, the RIG.yaml (see examples/RIG.yaml)")

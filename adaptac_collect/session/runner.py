@@ -240,6 +240,8 @@ class SessionRunner:
                 elapsed = sim.sim_time_ns - t0
                 if duration_ns is not None and elapsed >= duration_ns:
                     break
+                if getattr(controller, "episode_done", False):
+                    break  # the controller's task is over (a sim task: its expert is done or its check decided)
                 if controller is not None and elapsed >= next_control:
                     now = sim.now_ns()
                     recorder.apply(controller.step(now), now)

@@ -243,6 +243,11 @@ class Expert:
         self._segment_t0 = 0.0
         self._finished = False
 
+    @property
+    def finished(self) -> bool:
+        """The script has run out (the expert holds its last targets)."""
+        return self._finished
+
     def script(self) -> Iterator[Segment]:
         raise NotImplementedError
         yield  # pragma: no cover
