@@ -154,7 +154,11 @@ class RetargetConfig:
 @dataclass
 class MediaPipeConfig:
     model_path: str | None = None  # else $ADAPTAC_HAND_LANDMARKER, else ~/.cache/adaptac/hand_landmarker.task
-    num_hands: int = 2  # look for both so the requested side can be picked when two hands are visible
+    # One hand: MediaPipe then runs its palm detector only when it has lost the hand (with 2 it detects on every
+    # frame that shows fewer than two hands: 2.5x slower, measured). When the one hand it tracks is the other side,
+    # a two-hand landmarker takes over until the requested side is found alone again (`two_hand_fallback`).
+    num_hands: int = 1
+    two_hand_fallback: bool = True
     # dex-retargeting uses 0.8 for detection and tracking; presence keeps MediaPipe's default.
     min_hand_detection_confidence: float = 0.8
     min_hand_presence_confidence: float = 0.5
@@ -200,6 +204,43 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.side must be one of {HAND_SIDES}, got {self.side!r}")
         if self.backend not in ("mediapipe", "hamer"):
             raise ValueError(f"TrackerConfig.backend must be 'mediapipe' or 'hamer', got {self.backend!r}")
+
+
+@dataclass
+class WristFilterConfig:
+    """Steadies the tracked wrist pose before it drives the arm: a One Euro filter (Casiez et al., CHI 2012: little
+    smoothing when the hand moves fast, strong smoothing when it is still) and rejection of position jumps no hand
+    makes (a depth reading off the hand, a tracker glitch)."""
+
+    enabled: bool = True
+    min_cutoff_hz: float = 1.0  # position cutoff of a still hand
+    beta: float = 1.0  # cutoff rise per m/s of wrist speed
+    derivative_cutoff_hz: float = 1.0
+    # A monocular fit's depth (camera z) is several times noisier than its image-plane position (measured on the
+    # shared video: 15 mm std of a still hand's depth against ~2 mm laterally): a lower cutoff on that axis.
+    # 0.1 Hz (a 1.6 s time constant): the arm follows a monocular depth only slowly; an RGB-D camera's depth gets
+    # the full cutoff (benchmarks/retarget.py measures jitter and time on the workspace limit).
+    monocular_depth_min_cutoff_hz: float = 0.1
+    monocular_depth_beta: float = 0.0  # its noise would raise the cutoff as if the hand moved
+    rotation_min_cutoff_hz: float = 1.0
+    rotation_beta: float = 0.5  # per rad/s
+    # A new position farther from the filtered one than this speed allows (plus the margin) is rejected: the arm
+    # holds. After `max_rejected_frames` in a row the hand really is there: the filter starts over at it.
+    outlier_speed_m_s: float = 3.0
+    outlier_margin_m: float = 0.05
+    max_rejected_frames: int = 5
+    # A gap this long between tracked frames (the hand was lost) starts the filter over at the next frame, where
+    # the clutch re-anchors: no slow glide from where the hand was.
+    restart_after_gap_s: float = 0.3
+
+    def __post_init__(self):
+        for name in ("restart_after_gap_s", "min_cutoff_hz", "derivative_cutoff_hz", "monocular_depth_min_cutoff_hz",
+                     "rotation_min_cutoff_hz", "outlier_speed_m_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"WristFilterConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.beta < 0 or self.monocular_depth_beta < 0 or self.rotation_beta < 0 or self.outlier_margin_m < 0 or self.max_rejected_frames < 0:
+            raise ValueError("WristFilterConfig: beta, rotation_beta, outlier_margin_m and max_rejected_frames must "
+                             "be >= 0")
 
 
 @dataclass

@@ -143,9 +143,18 @@ def test_two_hands_pick_the_requested_side(frames, side):
     rgb = frames[0].rgb
     both = np.ascontiguousarray(np.hstack([rgb, rgb[:, ::-1]]))
     with MediaPipeHandTracker(tracker_config(side=side)) as tracker:
+        assert tracker.config.mediapipe.num_hands == 1  # one hand: palm detection only when tracking is lost
         detections = tracker.detect(both, 0)
+        # It locked on one hand; if that was the other side, the two-hand fallback found both.
+        assert side in [d.handedness for d in detections]
+        assert (sorted(d.handedness for d in detections) == ["left", "right"]) == tracker.fallback_active
         out = tracker.track(both, 33_000_000)
-    assert sorted(d.handedness for d in detections) == ["left", "right"]
+        # The requested hand alone again: the fallback hands back to the one-hand landmarker, which tracks it.
+        alone = np.ascontiguousarray(np.hstack([rgb, np.zeros_like(rgb)]) if side == "right"
+                                     else np.hstack([np.zeros_like(rgb), rgb[:, ::-1]]))
+        again = [tracker.track(alone, (2 + k) * 33_000_000) for k in range(3)]
+        assert not tracker.fallback_active
+    assert all(a.tracked and a.handedness == side for a in again)
     assert out.tracked and out.handedness == side
     wrist_u = out.keypoints_2d[0, 0]
     assert (wrist_u < rgb.shape[1]) if side == "right" else (wrist_u > rgb.shape[1])

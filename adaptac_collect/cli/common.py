@@ -54,6 +54,17 @@ def add_session_arguments(parser, duration: float, episodes: bool = True) -> Non
                         help="dataset folder; episodes go to DIR/<task>/ (default: ./episodes)")
     parser.add_argument("--output", metavar="FILE.mcap",
                         help="exact episode file (with --episodes N: FILE_000.mcap, FILE_001.mcap, ...)")
+    if episodes:
+        parser.add_argument("--reset-s", type=float, default=0.0, metavar="S",
+                            help="between episodes the rig waits at home this long for the scene to be reset "
+                                 "(default 0; with keys the start key ends it early, inf waits for the key)")
+        parser.add_argument("--keys", choices=("auto", "on", "off"), default="auto",
+                            help="operator keys on the terminal (SPACE start/stop, r re-record, s success, "
+                                 "f failure, q end session; listed on screen): auto = when stdin is a terminal")
+    parser.add_argument("--view", nargs="?", const="native", choices=("native", "web"), default=None,
+                        help="show the session live in Rerun (the same layout as `view`): the native viewer, or "
+                             "`--view web` for a browser; the view drops its own frames when it cannot keep up, "
+                             "never the recording's")
 
 
 def progress_printer(quiet: bool):
@@ -76,3 +87,40 @@ def progress_printer(quiet: bool):
             print(line, flush=True)  # one line per update in logs
 
     return show
+
+
+class SessionExtras:
+    """The operator keys and the live view a session command asked for (`--keys`, `--view`); close() releases the
+    terminal and the viewer."""
+
+    def __init__(self, args):
+        from adaptac_collect.errors import UsageError
+        from adaptac_collect.session.hooks import HOOKS
+        from adaptac_collect.session.keys import TerminalKeys
+
+        self.keys = None
+        self.taps: list = []
+        wanted = getattr(args, "keys", "off")
+        if wanted == "on" or (wanted == "auto" and TerminalKeys.is_terminal(0)):
+            try:
+                self.keys = TerminalKeys(0)
+            except OSError as exc:
+                raise UsageError(f"--keys on: {exc}") from exc
+        view = getattr(args, "view", None)
+        if view:
+            if HOOKS.open_live_view is None:
+                self.close()
+                raise UsageError("--view needs the viewer package (rerun-sdk): pip install 'adaptac[viewer]'")
+            try:
+                self.taps.append(HOOKS.open_live_view(view))
+            except Exception:
+                self.close()
+                raise
+
+    def close(self) -> None:
+        if self.keys is not None:
+            self.keys.close()
+            self.keys = None
+        for tap in self.taps:
+            tap.close()
+        self.taps = []

@@ -10,7 +10,7 @@ import math
 import sys
 from pathlib import Path
 
-from adaptac_collect.cli.common import add_session_arguments, add_set_argument, fail
+from adaptac_collect.cli.common import SessionExtras, add_session_arguments, add_set_argument, fail
 
 RETARGET_METHODS = ("dexpilot", "vector", "position")
 HAND_SIDES = ("right", "left")
@@ -74,6 +74,8 @@ def _make_tracker(config):
 
 # ---- teleop -------------------------------------------------------------------------------------------------------
 def cmd_teleop(args) -> int:
+    import dataclasses
+
     from adaptac_collect.contract import schema
     from adaptac_collect.cli.common import progress_printer
     from adaptac_collect.config_io import ConfigError
@@ -109,42 +111,64 @@ def cmd_teleop(args) -> int:
     from adaptac_collect.session.rigs import build_sim_rig, camera_calibration
     from adaptac_collect.session.runner import EpisodeSetup, SessionConfig, SessionRunner
     from adaptac_collect.session.operator_source import TrackedOperatorSource
-    from adaptac_collect.session.teleop import TeleopController
+    from adaptac_collect.session.teleop import TeleopController, TeleopStats
 
     import threading
 
-    stop = threading.Event()  # the end of the video ends the recording
+    stop = threading.Event()  # the end of the video ends the session
     source = TrackedOperatorSource(video, tracker, config.source, base_from_camera=config.wrist_to_arm.base_from_camera,
                                    on_end=stop.set)
+    what = f"camera {source_arg}" if isinstance(source_arg, int) else f"video {source_arg} ({video.fps:g} fps)"
+    controllers: list[TeleopController] = []
+
+    def build(index: int) -> EpisodeSetup:
+        """Each episode: a fresh sim rig at home, the operator source's camera for this episode, a new clutch."""
+        rig = first_rig.pop() if first_rig else build_sim_rig(dataclasses.replace(sim_config,
+                                                                                   seed=sim_config.seed + index))
+        camera = source.open_camera() if controllers else source.camera  # the first was opened with the source
+        rig.devices.cameras[OPERATOR_CAMERA_NAME] = camera
+        rig.devices.operator_camera = OPERATOR_CAMERA_NAME
+        rig.calibration[f"camera/{OPERATOR_CAMERA_NAME}"] = camera_calibration(OPERATOR_CAMERA_NAME, camera)
+        rig.static_transforms.append((schema.FRAME_BASE, schema.camera_frame(OPERATOR_CAMERA_NAME),
+                                      camera.extrinsics_base_from_camera))
+        controller = TeleopController(source, rig.handle.tcp_pose, config)
+        controllers.append(controller)
+        return EpisodeSetup(rig, controller, person_in_loop=True,
+                            robot={"teleop_source": str(source_arg), "retarget_method": config.retarget.mode,
+                                   "tracker": config.tracker.backend})
+
     try:
-        rig = build_sim_rig(sim_config)
-    except Exception as exc:  # noqa: BLE001 - e.g. no EGL: say so and release the video and the tracker
+        first_rig = [build_sim_rig(sim_config)]  # fail early and clearly (e.g. no EGL), before the operator is asked
+    except Exception as exc:  # noqa: BLE001 - say so and release the video and the tracker
         source.close()
         return fail(f"cannot build the sim rig: {exc}")
-    camera = source.camera
-    rig.devices.cameras[OPERATOR_CAMERA_NAME] = camera
-    rig.devices.operator_camera = OPERATOR_CAMERA_NAME
-    rig.calibration[f"camera/{OPERATOR_CAMERA_NAME}"] = camera_calibration(OPERATOR_CAMERA_NAME, camera)
-    rig.static_transforms.append((schema.FRAME_BASE, schema.camera_frame(OPERATOR_CAMERA_NAME),
-                                  camera.extrinsics_base_from_camera))
-    controller = TeleopController(source, rig.handle.tcp_pose, config)
-    what = f"camera {source_arg}" if isinstance(source_arg, int) else f"video {source_arg} ({video.fps:g} fps)"
-    setup = EpisodeSetup(rig, controller, person_in_loop=True, on_end=source.close,
-                         robot={"teleop_source": str(source_arg), "retarget_method": config.retarget.mode,
-                                "tracker": config.tracker.backend})
-    if args.episodes != 1:
+    try:
+        extras = SessionExtras(args)
+    except Exception:
         source.close()
-        rig.close()
-        return fail("teleop records one episode per command for now; run it again for the next episode")
-    runner = SessionRunner(
-        lambda _index: setup, task=args.task, operator=args.operator, recorder_config=recorder_config,
-        config=SessionConfig(episodes=1, duration_s=args.duration, pacing=args.pacing), out_dir=args.out,
-        output=args.output, quiet=args.quiet, progress=progress_printer(args.quiet), stop=stop,
-        describe=lambda _setup, path: (f"teleoperating the sim rig from {what} ({config.side} hand, "
-                                       f"{config.retarget.mode}); recording {path}"
-                                       + ("" if isinstance(source_arg, int) else " (or to the end of the video)")))
-    runner.run()
-    stats = controller.stats
+        raise
+    try:
+        runner = SessionRunner(
+            build, task=args.task, operator=args.operator, recorder_config=recorder_config,
+            config=SessionConfig(episodes=args.episodes, duration_s=args.duration, pacing=args.pacing,
+                                 reset_s=args.reset_s),
+            out_dir=args.out, output=args.output, quiet=args.quiet, progress=progress_printer(args.quiet), stop=stop,
+            keys=extras.keys, taps=extras.taps,
+            describe=lambda _setup, path: (f"teleoperating the sim rig from {what} ({config.side} hand, "
+                                           f"{config.retarget.mode}); recording {path}"
+                                           + ("" if isinstance(source_arg, int) else " (or to the end of the video)")))
+        runner.run()
+    finally:
+        extras.close()
+        source.close()
+        for rig in first_rig:
+            rig.close()
+    stats = TeleopStats()
+    for controller in controllers:
+        for name in ("frames", "followed_frames", "held_frames", "commands"):
+            setattr(stats, name, getattr(stats, name) + getattr(controller.stats, name))
+        for reason, count in controller.stats.held_reasons.items():
+            stats.held_reasons[reason] = stats.held_reasons.get(reason, 0) + count
     print(f"operator: {stats.frames} frames from {what}, {source.late_frames} skipped late; "
           f"{stats.followed_frames + stats.held_frames} retargeted (the newest each control tick): "
           f"{stats.followed_frames} followed, {stats.held_frames} held {dict(sorted(stats.held_reasons.items()))}; "

@@ -15,6 +15,7 @@ from adaptac_collect.devices.base import (
     Camera,
     CameraIntrinsics,
     DeviceDisconnected,
+    DeviceTimeout,
     OperatorHandFrame,
     OperatorHandSource,
     RGBDFrame,
@@ -97,8 +98,9 @@ class OperatorCamera(Camera):
         return self._buffer.get(timeout_s)
 
     def close(self) -> None:
-        # Only this view: the source keeps feeding the controller until the source itself is closed.
+        # Only this view (one episode's): the source keeps feeding the controller until the source itself is closed.
         self._buffer.close(f"operator camera {self.name!r} was closed")
+        self._source._detach(self)
 
 
 class TrackedOperatorSource(OperatorHandSource):
@@ -116,17 +118,21 @@ class TrackedOperatorSource(OperatorHandSource):
                  intrinsics: CameraIntrinsics | None = None, base_from_camera=None,
                  camera_name: str = OPERATOR_CAMERA_NAME, on_end: Callable[[], None] | None = None):
         self.config = config or OperatorSourceConfig()
+        intrinsics = intrinsics or getattr(video, "intrinsics", None)  # an RGB-D camera's own
         self.video = video
         self.tracker = tracker
+        self._prefetch = self.config.prefetch_frames > 0 and not getattr(video, "provides_depth", False)
         # Given intrinsics go to the tracker (metric wrist pose); without them the tracker assumes its default
         # pinhole, which is then also what the episode's calibration records.
         self._intrinsics = intrinsics
         tracker_config = getattr(tracker, "config", None)
         wrist_cfg = getattr(tracker_config, "wrist_pose", None) or WristPoseConfig()
         self.camera_intrinsics = intrinsics or default_intrinsics(video.width, video.height, wrist_cfg)
-        base_from_camera = np.eye(4) if base_from_camera is None else np.asarray(base_from_camera, dtype=np.float64)
-        self.camera = OperatorCamera(self, camera_name, self.camera_intrinsics, base_from_camera,
-                                     self.config.camera_buffer_frames)
+        self._base_from_camera = (np.eye(4) if base_from_camera is None
+                                  else np.asarray(base_from_camera, dtype=np.float64))
+        self._camera_name = camera_name
+        self._feed: OperatorCamera | None = None
+        self.camera = self.open_camera()
         self._frames = SampleBuffer(self.config.buffer_frames, f"operator source {video.source!r}", "is the operator source started?")
         self._on_end = on_end
         self._stop = threading.Event()
@@ -139,6 +145,31 @@ class TrackedOperatorSource(OperatorHandSource):
         self.frames_read = 0  # frames tracked
         self.frames_tracked = 0
         self.late_frames = 0
+
+    def open_camera(self) -> OperatorCamera:
+        """A fresh recorder camera for the next episode (a session records many episodes from one source); images
+        tracked while no camera is open (the reset pause between episodes) go to no recording."""
+        camera = OperatorCamera(self, self._camera_name, self.camera_intrinsics, self._base_from_camera,
+                                self.config.camera_buffer_frames)
+        self.camera = camera  # the newest episode's (stays readable after it closed)
+        self._feed = camera  # the one the tracker thread fills; None while no episode records
+        return camera
+
+    def _detach(self, camera: OperatorCamera) -> None:
+        with self._lock:
+            if self._feed is camera:
+                self._feed = None
+
+    def drain(self) -> int:
+        """Forget the tracked frames waiting (left from the pause before an episode); -> how many."""
+        count = 0
+        while self._frames.pending():
+            try:
+                self._frames.get(0.0)
+            except (DeviceTimeout, DeviceDisconnected):
+                break
+            count += 1
+        return count
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -171,13 +202,20 @@ class TrackedOperatorSource(OperatorHandSource):
         is_file = not video.is_camera
         wall0 = clock0 = None
         reason = "closed"
+        if self._prefetch:
+            from retarget.trackers.video import PrefetchedVideo
+
+            video = self.video = PrefetchedVideo(video, self.config.prefetch_frames)
         try:
             while not self._stop.is_set():
                 frame = video.read()
                 if frame is None:
-                    reason = f"video file {video.source} ended after {self.frames_seen} frames"
+                    ended = getattr(video, "end_reason", "")
+                    reason = (f"video file {video.source} ended after {self.frames_seen} frames" if is_file else
+                              f"camera {video.source} ended after {self.frames_seen} frames"
+                              + (f" ({ended})" if ended else ""))
                     break
-                if cfg.max_frames is not None and frame.index >= cfg.max_frames:
+                if cfg.max_frames is not None and self.frames_seen >= cfg.max_frames:
                     reason = f"reached max_frames={cfg.max_frames} of video {video.source}"
                     break
                 if is_file:
@@ -194,13 +232,16 @@ class TrackedOperatorSource(OperatorHandSource):
                     stamp_ns = clock0 + frame.timestamp_ns
                 else:
                     stamp_ns = frame.timestamp_ns  # capture time on the process clock
-                received_ns = clock.now_ns()
-                hand = self.tracker.track(frame.rgb, stamp_ns, intrinsics=self._intrinsics)
+                received_ns = getattr(frame, "host_time_ns", None) or clock.now_ns()
+                depth = getattr(frame, "depth", None)
+                hand = self.tracker.track(frame.rgb, stamp_ns, depth=depth, intrinsics=self._intrinsics)
                 hand.image = frame.rgb
                 self.frames_read += 1
                 self.frames_tracked += int(hand.tracked)
-                self.camera._buffer.put(RGBDFrame(color=frame.rgb, depth=None, host_time_ns=received_ns,
-                                                  device_time_ns=stamp_ns, frame_index=frame.index))
+                camera = self._feed
+                if camera is not None:
+                    camera._buffer.put(RGBDFrame(color=frame.rgb, depth=depth, host_time_ns=received_ns,
+                                                 device_time_ns=stamp_ns, frame_index=frame.index))
                 self._frames.put(hand)
         except Exception as exc:  # noqa: BLE001 - surfaced to readers and to `error`
             self.error = exc
@@ -208,7 +249,9 @@ class TrackedOperatorSource(OperatorHandSource):
         finally:
             self.end_reason = reason
             self._frames.finish(reason)
-            self.camera._buffer.finish(reason)
+            camera = self._feed
+            if camera is not None:
+                camera._buffer.finish(reason)
             self.ended.set()
             if self._on_end is not None:
                 self._on_end()

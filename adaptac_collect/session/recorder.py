@@ -157,6 +157,7 @@ class Recorder:
         hand_model_urdf: str | None = None,
         static_transforms: list[tuple[str, str, np.ndarray]] | None = None,
         clock_ns: Callable[[], int] = clock.now_ns,
+        taps: list | None = None,
     ):
         # The recording's clock: the process clock, or a lockstep rig's sim clock (then stats, the repeated /tf and
         # the end record are stamped on the episode's own timeline, whatever the wall clock does).
@@ -165,6 +166,9 @@ class Recorder:
         self.devices = devices
         self.controller = controller
         self._writer = EpisodeWriter(episode_path, info, calibration, robot, hand_model_urdf, config.writer)
+        # Taps (the live view) see each message after it is written, on the writer thread; `offer` never blocks.
+        self._taps = list(taps or [])
+        self._tap_episode = (Path(episode_path), info, calibration or {}, hand_model_urdf)
         self._writer_queue: queue.Queue = queue.Queue(maxsize=config.writer_queue_capacity)
         self._frame_queues = {name: queue.Queue(maxsize=config.frame_queue_capacity) for name in devices.cameras}
         self._stop = threading.Event()
@@ -460,6 +464,8 @@ class Recorder:
                     break
                 topic, message, log_ns, publish_ns, counters = item
                 self._writer.write(topic, message, log_ns, publish_ns)
+                for tap in self._taps:
+                    tap.offer(topic, message, log_ns)
                 counters.written += 1
                 counters.window_count += 1
                 counters.max_queue_depth = max(counters.max_queue_depth, self._writer_queue.qsize())
@@ -473,6 +479,8 @@ class Recorder:
         message = self._stats_message(now)
         self._last_stats_message = message
         self._writer.write(schema.TOPIC_RECORDER_STATS, message, now, now)
+        for tap in self._taps:
+            tap.offer(schema.TOPIC_RECORDER_STATS, message, now)
 
     # ---- lifecycle ---------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -493,6 +501,9 @@ class Recorder:
                     pass
             self._writer.discard_if_empty()
             raise
+        joint_names = tuple(d.hand.joint_names) if d.hand is not None else ()
+        for tap in self._taps:
+            tap.begin_episode(*self._tap_episode, joint_names)
         for name, camera in d.cameras.items():
             self._counters(schema.camera_color_topic(name), camera)
         for device, topic in ((d.tactile, schema.TOPIC_TACTILE), (d.hand, schema.TOPIC_HAND_STATE),
@@ -531,19 +542,23 @@ class Recorder:
         group.append(thread)
 
     def run(self, duration_s: float, progress: Callable[[Recorder], None] | None = None,
-            stop_event: threading.Event | None = None, progress_interval_s: float = 1.0) -> Path:
-        """Record for `duration_s` (inf: until stop_event), calling `progress` about every second."""
+            stop_event: threading.Event | tuple[threading.Event, ...] | None = None,
+            progress_interval_s: float = 1.0, poll_s: float = 0.1) -> Path:
+        """Record for `duration_s` (inf: until a stop event is set), calling `progress` about every second."""
+        events = () if stop_event is None else stop_event if isinstance(stop_event, tuple) else (stop_event,)
         self.start()
         deadline = time.monotonic() + duration_s if math.isfinite(duration_s) else math.inf
+        next_progress = time.monotonic() + progress_interval_s
         try:
             while time.monotonic() < deadline and not self._stop.is_set():
-                if stop_event is not None and stop_event.is_set():
+                if any(event.is_set() for event in events):
                     break
                 if self._all_disconnected():
                     break
-                time.sleep(min(progress_interval_s, max(0.0, deadline - time.monotonic())))
-                if progress is not None:
+                time.sleep(min(poll_s, max(0.0, deadline - time.monotonic())))  # a stop key acts within poll_s
+                if progress is not None and time.monotonic() >= next_progress:
                     progress(self)
+                    next_progress = time.monotonic() + progress_interval_s
         finally:
             path = self.stop()
         return path
@@ -568,6 +583,8 @@ class Recorder:
         if self._writer_thread is not None:
             self._writer_queue.put(_STOP)
             self._writer_thread.join()
+        for tap in self._taps:
+            tap.end_episode()
         if self.error is not None:
             raise RecordingError(
                 f"recording stopped: {self.error}; what was recorded is kept in {self._writer.recording_path} "

@@ -14,6 +14,7 @@ Pacing:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import signal
@@ -29,6 +30,7 @@ from adaptac_collect.contract.reader import Episode
 from adaptac_collect.contract.summary import EpisodeSummary, format_summary, summarize
 from adaptac_collect.errors import UsageError
 from adaptac_collect.session.controllers import Controller
+from adaptac_collect.session.keys import END_SESSION, FAILURE, RERECORD, START_STOP, SUCCESS
 from adaptac_collect.session.recorder import Recorder, RecorderConfig, RigDevices
 from adaptac_collect.session.rigs import Rig, episode_path_for, new_episode_info
 
@@ -37,18 +39,25 @@ NS_PER_S = 1_000_000_000
 DRAIN_POLL_S = 0.0005  # lockstep: how often the runner looks whether the recorder has caught up
 DRAIN_STALL_S = 30.0  # lockstep: a recorder that takes nothing for this long has failed
 FRAME_QUEUE_MARGIN = 2  # lockstep: raw frames one step may add to a camera's encoder queue
+KEY_WAIT_S = 0.1  # how often a waiting session looks at the keys and the stop flag
+LABEL_OF = {SUCCESS: "success", FAILURE: "failure"}
 
 
 @dataclass(frozen=True)
 class SessionConfig:
     episodes: int = 1
-    duration_s: float = 10.0  # per episode; <= 0 or inf: until stopped (Ctrl-C) or the devices end
+    duration_s: float = 10.0  # per episode; <= 0 or inf: until stopped (Ctrl-C, a key) or the devices end
     pacing: str = "auto"  # auto: lockstep on the sim rig unless a person is in the loop
     progress_interval_s: float = 1.0
+    # Between episodes the rig is rebuilt at home and waits this long (the operator resets the scene); with operator
+    # keys the start key ends the wait early, and inf waits for it.
+    reset_s: float = 0.0
 
     def __post_init__(self):
         if self.episodes < 1:
             raise UsageError(f"--episodes must be at least 1, got {self.episodes}")
+        if math.isnan(self.reset_s) or self.reset_s < 0:
+            raise UsageError(f"--reset-s must be >= 0 seconds (inf: wait for the start key), got {self.reset_s}")
         if self.pacing not in PACINGS:
             raise UsageError(f"pacing must be one of {PACINGS}, got {self.pacing!r}")
         if math.isnan(self.duration_s):
@@ -81,18 +90,28 @@ class EpisodeResult:
     pacing: str
     real_time_factor: float  # sim (or episode) seconds per wall second
     setup: EpisodeSetup
+    label: str = ""  # "success" | "failure" once the operator marked it
+    discarded_to: Path | None = None  # where a re-recorded (botched) take was moved
+
+
+DISCARDED_FOLDER = ".discarded"  # under the dataset root; the curation index skips dot folders
 
 
 class SessionRunner:
     """Runs `config.episodes` episodes; `build(index)` makes each one's rig and controller (a fresh sim scene,
-    seeded by the index)."""
+    seeded by the index, with the rig at home).
+
+    With `keys` (operator keys on the terminal, `adaptac_collect.session.keys`) the operator starts and stops each
+    episode, re-records a botched one (its file is moved to `<dataset>/.discarded/`, never overwritten), labels it
+    success or failure on the spot (through `hooks.HOOKS.label_episode`, the curation index) and ends the session.
+    `taps` see every message written (the live view)."""
 
     def __init__(self, build: Callable[[int], EpisodeSetup], *, task: str, operator: str,
                  recorder_config: RecorderConfig, config: SessionConfig, out_dir: str | Path = "episodes",
                  output: str | Path | None = None, quiet: bool = False,
                  progress: Callable[[Recorder], None] | None = None,
                  describe: Callable[[EpisodeSetup, Path], str] | None = None,
-                 stop: threading.Event | None = None):
+                 stop: threading.Event | None = None, keys=None, taps: list | None = None):
         if output is not None and Path(output).is_dir():
             raise UsageError(f"--output {output} is a folder; --output names the episode file, --out the folder")
         self.build = build
@@ -104,7 +123,17 @@ class SessionRunner:
         self.progress = progress
         self.describe = describe
         self.stop = stop or threading.Event()  # set by SIGINT/SIGTERM, or by a source that ended
-        self.results: list[EpisodeResult] = []
+        self.keys = keys
+        self.taps = list(taps or [])
+        self.results: list[EpisodeResult] = []  # the kept episodes, in order
+        self.discarded: list[EpisodeResult] = []
+        self._episode_stop = threading.Event()  # ends the episode in progress (a key, a signal)
+        self._wall0 = 0.0
+        self._wall_s = 0.0
+
+    @property
+    def dataset_root(self) -> Path:
+        return self.out_dir if self.output is None else self.output.parent
 
     # ---- the session ------------------------------------------------------------------------------------------
     def run(self) -> list[EpisodeResult]:
@@ -113,30 +142,132 @@ class SessionRunner:
 
         def on_signal(signum, _frame):
             self.stop.set()
+            self._episode_stop.set()
             signal.signal(signum, signal.SIG_DFL)  # a second signal stops at once; repair recovers the file
 
         if in_main:
             for s in previous:
                 signal.signal(s, on_signal)
+        self._wall0 = time.perf_counter()
         try:
-            for index in range(self.config.episodes):
-                if self.stop.is_set():
-                    break
-                self.results.append(self._episode(index))
+            self._session()
         finally:
+            self._wall_s = time.perf_counter() - self._wall0
             if in_main:
                 for s, handler in previous.items():
                     signal.signal(s, handler)
-        if len(self.results) > 1 and not self.quiet:
-            print(self.session_summary())
+        if (len(self.results) > 1 or self.keys is not None or self.discarded) and not self.quiet:
+            print(self.session_summary(), flush=True)
         return self.results
+
+    def _say(self, text: str) -> None:
+        print(text, flush=True)
+
+    def _session(self) -> None:
+        episodes = self.config.episodes
+        if self.keys is not None:
+            self._say(self.keys.bindings.help())
+        while not self.stop.is_set():
+            index = len(self.results)
+            if index >= episodes and self.keys is None:
+                break
+            if index > 0 or self.keys is not None:
+                # between episodes: the next rig is built at home; the operator resets the scene, marks the last
+                # episode, re-records it, or ends the session
+                if self._between_episodes(index) == END_SESSION:
+                    break
+                index = len(self.results)  # a re-record in the pause took the last one back
+                if index >= episodes:
+                    break
+            result, action = self._episode(index)
+            if action == RERECORD:
+                self._discard(result)
+            else:
+                self.results.append(result)
+                if result.label:
+                    self._label(result, result.label)
+            if action == END_SESSION:
+                break
+
+    def _between_episodes(self, index: int) -> str:
+        """The reset pause before episode `index` (after the last one: the chance to mark or re-record it)."""
+        episodes = self.config.episodes
+        last_done = index >= episodes
+        reset_s = self.config.reset_s if index > 0 else 0.0
+        if self.keys is None:
+            if reset_s > 0:
+                self._say(f"reset: the rig is at home; episode {index + 1}/{episodes} starts in {reset_s:g} s")
+                self.stop.wait(reset_s)
+            return START_STOP
+        if last_done:
+            self._say(f"all {episodes} episodes recorded: [s]/[f] label the last, [r] re-record it, SPACE or [q] "
+                      "ends the session")
+            deadline = math.inf
+        else:
+            wait = "press SPACE to start" if math.isinf(reset_s) or index == 0 and reset_s == 0 else (
+                f"starts in {reset_s:g} s (SPACE: now)")
+            self._say(f"episode {index + 1}/{episodes}: the rig is at home; {wait}")
+            deadline = time.monotonic() + (reset_s if index > 0 else math.inf)
+        while not self.stop.is_set():
+            action = self.keys.get(min(KEY_WAIT_S, max(0.0, deadline - time.monotonic())))
+            if action is None:
+                if time.monotonic() >= deadline:
+                    return START_STOP
+                continue
+            if action == END_SESSION or (action == START_STOP and last_done):
+                return END_SESSION
+            if action == START_STOP:
+                return START_STOP
+            if not self.results:
+                self._say("no episode recorded yet: nothing to label or re-record")
+                continue
+            last = self.results[-1]
+            if action in (SUCCESS, FAILURE):
+                self._label(last, LABEL_OF[action])
+            elif action == RERECORD:
+                self.results.pop()
+                self._discard(last)
+                return self._between_episodes(len(self.results))
+        return END_SESSION
+
+    def _label(self, result: EpisodeResult, label: str) -> None:
+        result.label = label
+        from adaptac_collect.session.hooks import HOOKS
+
+        if HOOKS.label_episode is None:
+            self._say(f"episode {result.index + 1}: {label} (not stored: the curation index needs the viewer "
+                      "package; label it later with `adaptac-collect label`)")
+            return
+        try:
+            HOOKS.label_episode(self.dataset_root, result.path, label)
+        except Exception as exc:  # noqa: BLE001 - a label that cannot be stored must not end the session
+            self._say(f"episode {result.index + 1}: could not store the label {label!r} ({exc})")
+            return
+        self._say(f"episode {result.index + 1} marked {label}: {result.path.name}")
+
+    def _discard(self, result: EpisodeResult) -> None:
+        """Move a botched take out of the dataset (kept, never overwritten, never indexed)."""
+        folder = self.dataset_root / DISCARDED_FOLDER
+        folder.mkdir(parents=True, exist_ok=True)
+        target = folder / result.path.name
+        k = 1
+        while target.exists():
+            target = folder / f"{result.path.stem}.{k}{result.path.suffix}"
+            k += 1
+        result.path.replace(target)
+        result.discarded_to = target
+        self.discarded.append(result)
+        self._say(f"episode {result.index + 1} discarded (moved to {target}); it will be recorded again")
 
     def session_summary(self) -> str:
         drops = sum(r.summary.total_dropped for r in self.results)
         seconds = sum(r.summary.duration_s for r in self.results)
-        paces = sorted({r.pacing for r in self.results})
-        return (f"session: {len(self.results)} episodes, {seconds:.1f} s recorded, {drops} drops, "
-                f"pacing {'/'.join(paces)}")
+        paces = sorted({r.pacing for r in self.results}) or ["-"]
+        labels = collections.Counter(r.label or "unlabelled" for r in self.results)
+        label_text = ", ".join(f"{labels[k]} {k}" for k in ("success", "failure", "unlabelled") if labels[k])
+        return (f"session: {len(self.results)} episodes kept ({label_text or 'none'}), {len(self.discarded)} "
+                f"re-recorded; {seconds:.1f} s recorded in {self._wall_s or time.perf_counter() - self._wall0:.1f} s, "
+                f"{drops} drops, pacing {'/'.join(paces)}")
 
     def episode_path(self, index: int, info: schema.EpisodeInfo) -> Path:
         if self.output is None:
@@ -159,7 +290,8 @@ class SessionRunner:
             return "realtime"
         return "lockstep"
 
-    def _episode(self, index: int) -> EpisodeResult:
+    def _episode(self, index: int) -> tuple[EpisodeResult, str]:
+        """Record episode `index`; -> (result, how it ended: START_STOP normally, RERECORD or END_SESSION by key)."""
         setup = self.build(index)
         rig = setup.rig
         try:
@@ -174,16 +306,20 @@ class SessionRunner:
             recorder = Recorder(path, info, devices, None if lockstep else setup.controller, self.recorder_config,
                                 calibration=rig.calibration, robot={**rig.robot, **setup.robot},
                                 hand_model_urdf=rig.hand_model_urdf, static_transforms=rig.static_transforms,
-                                clock_ns=rig.handle.now_ns if lockstep else _process_clock())
+                                clock_ns=rig.handle.now_ns if lockstep else _process_clock(), taps=self.taps)
         except BaseException:
             _close(setup)
             raise
         recorder.end_record_extra["pacing"] = pacing
         if not self.quiet:
             what = self.describe(setup, path) if self.describe else f"recording {path} on the {rig.name} rig"
-            how_long = f"for {self.config.duration_s:g} s" if self.config.bounded else "until Ctrl-C"
+            how_long = f"for {self.config.duration_s:g} s" if self.config.bounded else "until stopped"
             episode = f"episode {index + 1}/{self.config.episodes}: " if self.config.episodes > 1 else ""
             print(f"{episode}{what} {how_long} ({'lockstep, sim time' if lockstep else 'real time'})", flush=True)
+        self._episode_stop.clear()
+        if self.stop.is_set():
+            self._episode_stop.set()
+        watcher = _EpisodeKeys(self.keys, self._episode_stop, self._say, index) if self.keys is not None else None
         wall0 = time.perf_counter()
         try:
             if setup.on_start is not None:
@@ -192,9 +328,11 @@ class SessionRunner:
                 episode_path, sim_seconds = self._run_lockstep(recorder, setup)
             else:
                 episode_path = recorder.run(self.config.duration_s if self.config.bounded else math.inf,
-                                            progress=self.progress, stop_event=self.stop)
+                                            progress=self.progress, stop_event=(self.stop, self._episode_stop))
                 sim_seconds = None
         finally:
+            if watcher is not None:
+                watcher.close()
             _close(setup)
         wall = time.perf_counter() - wall0
         if not self.quiet and self.progress is not None and sys.stdout.isatty():
@@ -202,10 +340,14 @@ class SessionRunner:
         with Episode(episode_path) as episode:
             summary = summarize(episode)
         rtf = (sim_seconds if sim_seconds is not None else summary.duration_s) / wall if wall > 0 else 0.0
-        result = EpisodeResult(index, Path(episode_path), summary, pacing, rtf, setup)
+        result = EpisodeResult(index, Path(episode_path), summary, pacing, rtf, setup,
+                               label=watcher.label if watcher is not None else "")
         print(format_summary(summary))
         print(self.pacing_line(result))
-        return result
+        action = watcher.action if watcher is not None else START_STOP
+        if self.keys is not None and action != RERECORD:
+            self._say(f"episode {index + 1}/{self.config.episodes} saved: {result.path}")
+        return result, action
 
     @staticmethod
     def pacing_line(result: EpisodeResult) -> str:
@@ -236,7 +378,7 @@ class SessionRunner:
         recorder.start()
         wall0 = time.perf_counter()
         try:
-            while not self.stop.is_set() and recorder.error is None:
+            while not self.stop.is_set() and not self._episode_stop.is_set() and recorder.error is None:
                 elapsed = sim.sim_time_ns - t0
                 if duration_ns is not None and elapsed >= duration_ns:
                     break
@@ -288,6 +430,36 @@ class SessionRunner:
                 raise RuntimeError(f"the recorder took no sample for {DRAIN_STALL_S:g} s in a lockstep session "
                                    f"({sim.pending()} waiting); its device loops have stopped")
             time.sleep(DRAIN_POLL_S)
+
+
+class _EpisodeKeys:
+    """While an episode records: the start/stop key ends it (kept), re-record ends it to be discarded, end-session
+    ends it and the session, success/failure label it once it is saved."""
+
+    def __init__(self, keys, episode_stop: threading.Event, say: Callable[[str], None], index: int):
+        self.keys, self.episode_stop, self.say, self.index = keys, episode_stop, say, index
+        self.action = START_STOP
+        self.label = ""
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="episode-keys", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while not self._done.is_set():
+            action = self.keys.get(KEY_WAIT_S)
+            if action is None:
+                continue
+            if action in LABEL_OF:
+                self.label = LABEL_OF[action]
+                self.say(f"episode {self.index + 1} will be marked {self.label}")
+                continue
+            self.action = action
+            self.episode_stop.set()
+            return
+
+    def close(self) -> None:
+        self._done.set()
+        self._thread.join()
 
 
 def _primary_topics(devices: RigDevices) -> list[str]:

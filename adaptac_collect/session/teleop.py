@@ -36,6 +36,7 @@ from adaptac_collect.session.teleop_config import (
     OPERATOR_CAMERA_NAME,
     TeleopConfig,
 )
+from retarget.trackers.base import POSE_DEPTH_MISSING
 from adaptac_collect.devices.base import (
     DeviceDisconnected,
     DeviceTimeout,
@@ -52,6 +53,13 @@ class TeleopStats:
     followed_frames: int = 0  # frames the controller followed (tracked, screened ok)
     held_frames: int = 0  # frames marked untracked (no hand, NaN, wrong side, outside the image) or held by the solver
     held_reasons: dict[str, int] = field(default_factory=dict)
+    wrist_sources: dict[str, int] = field(default_factory=dict)  # followed frames by wrist source (depth, pnp, ...)
+    wrist_outliers: int = 0  # followed frames whose wrist position the filter rejected (the arm held)
+
+    @property
+    def depth_fallbacks(self) -> int:
+        """Frames with depth but no valid reading at the wrist: their wrist position is the monocular fit."""
+        return self.wrist_sources.get(POSE_DEPTH_MISSING, 0)
 
 
 def diagnostics_message(time_ns: int, tracking_lost: bool, cost: float, iterations: int, status: str,
@@ -77,12 +85,14 @@ class TeleopController(Controller):
                  camera_name: str = OPERATOR_CAMERA_NAME):
         from retarget.hand_model import LeapHandModel
         from retarget.optimizers import SeqRetargeter
+        from retarget.trackers.wrist_filter import WristPoseFilter
 
         self.config = config or TeleopConfig()
         self.source = source
         self._current_tcp_pose = current_tcp_pose
         self.hand_model = hand_model or LeapHandModel(self.config.side)
         self.retargeter = SeqRetargeter(self.config.retarget, self.hand_model)
+        self.wrist_filter = WristPoseFilter(self.config.wrist_filter)
         self._lower, self._upper = self.retargeter.lower, self.retargeter.upper
         self.image_size = image_size or getattr(source, "image_size", None)
         self.camera_name = camera_name
@@ -97,12 +107,18 @@ class TeleopController(Controller):
         return self.arm is not None and self.arm.engaged
 
     def reset(self) -> None:
-        """Episode start: warm start, filter, pinch state and the clutch all start over."""
+        """Episode start: warm start, filter, pinch state and the clutch all start over; frames left waiting from
+        the pause before the episode are dropped (the operator has moved since)."""
+        drain = getattr(self.source, "drain", None)
+        if drain is not None:
+            drain()
         self.retargeter.reset()
+        self.wrist_filter.reset()
         self.arm = None  # WristToArm, built when the clutch engages
         self._hand_q = self.retargeter.problem.initial_q.copy()  # replaced by the first followed frame
         self._tcp: np.ndarray | None = None
         self._follow_frame: OperatorHandFrame | None = None  # newest followed frame
+        self._follow_wrist: np.ndarray | None = None  # its wrist pose, filtered (None: rejected as an outlier)
         self._follow_ns: int | None = None  # tick time it arrived
         self._last_tick_ns: int | None = None
         self.source_ended = False
@@ -149,11 +165,20 @@ class TeleopController(Controller):
             else:
                 self.stats.followed_frames += 1
                 self._follow_frame, self._follow_ns = frame, now_ns
+                source = frame.wrist_source or "unknown"
+                self.stats.wrist_sources[source] = self.stats.wrist_sources.get(source, 0) + 1
+                self._follow_wrist = None
+                if np.isfinite(frame.wrist_pose_camera).all():
+                    self._follow_wrist = self.wrist_filter(frame.wrist_pose_camera, frame.device_time_ns,
+                                                           frame.wrist_source)
+                    self.stats.wrist_outliers += self._follow_wrist is None
                 if np.isfinite(q).all():
                     self._hand_q = np.minimum(np.maximum(q, self._lower), self._upper)
             if lost:
-                # This newest frame is not followable: stop following the previous one too (hand gone).
+                # This newest frame is not followable: stop following the previous one too (hand gone); the wrist
+                # filter starts over where the hand comes back (the clutch re-anchors there).
                 self._follow_frame = None
+                self.wrist_filter.reset()
         fresh = (self._follow_frame is not None and self._follow_ns is not None
                  and (now_ns - self._follow_ns) / NS_PER_S <= cfg.stale_frame_timeout_s)
         if not self.engaged:
@@ -163,13 +188,18 @@ class TeleopController(Controller):
         else:
             dt = min(max((now_ns - self._last_tick_ns) / NS_PER_S, 1e-4), cfg.max_tick_dt_s)
         self._last_tick_ns = now_ns
-        wrist = self._follow_frame.wrist_pose_camera if fresh else None
-        tcp = self.arm.update_vector(wrist, tracked=fresh, dt=dt)
+        wrist = self._follow_wrist if fresh else None
+        tcp = self.arm.update_vector(wrist, tracked=wrist is not None, dt=dt)
         if np.isfinite(tcp).all():
             self._tcp = tcp
         self.stats.commands += 1
         return Command(tcp_target=self._tcp.copy(), hand_q=self._hand_q.copy(), source=COMMAND_SOURCE_TELEOP,
                        extra_messages=messages)
+
+    def end_record(self) -> dict[str, str]:
+        """Into the episode's end record: where the wrist positions came from, and what the filter rejected."""
+        sources = ",".join(f"{k}:{v}" for k, v in sorted(self.stats.wrist_sources.items()))
+        return {"teleop_wrist_sources": sources, "teleop_wrist_outliers": str(self.stats.wrist_outliers)}
 
     def _engage(self) -> bool:
         from retarget.wrist_to_arm import WristToArm

@@ -11,6 +11,7 @@ from adaptac_collect.contract import codec
 from retarget.config import (
     RetargetConfig,
     TrackerConfig,
+    WristFilterConfig,
     WristToArmConfig,
 )
 
@@ -46,6 +47,9 @@ class OperatorSourceConfig:
     # than one frame period late for is skipped (counted as late) instead of slowing the video down.
     pace_files: bool = True
     max_frames: int | None = None  # stop after this many video frames (None: the whole file)
+    # Frames decoded ahead on their own thread, so decoding a 720p frame (~8 ms) overlaps tracking (0: decode in
+    # the tracker's thread).
+    prefetch_frames: int = 2
     thread_join_timeout_s: float = 5.0
 
     def __post_init__(self):
@@ -62,6 +66,7 @@ class TeleopConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
     wrist_to_arm: WristToArmConfig = field(default_factory=operator_facing_wrist_to_arm)
+    wrist_filter: WristFilterConfig = field(default_factory=WristFilterConfig)
     source: OperatorSourceConfig = field(default_factory=OperatorSourceConfig)
     # A hand with fewer of its 21 keypoints inside the image than this is leaving the frame: MediaPipe extrapolates
     # the missing landmarks, so its pose there is a guess.

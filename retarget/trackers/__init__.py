@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from retarget.trackers.base import HandTracker, default_intrinsics, estimate_wrist_pose
     from retarget.trackers.hamer_tracker import HAMER_INSTALL_HINT, HamerHandTracker
     from retarget.trackers.mediapipe_tracker import HandDetection, MediaPipeHandTracker, resolve_hand_landmarker_model
-    from retarget.trackers.video import VideoFrame, VideoSource
+    from retarget.trackers.video import PrefetchedVideo, VideoFrame, VideoSource
 
 _LAZY = {
     "HandTracker": "retarget.trackers.base",
@@ -28,6 +28,7 @@ _LAZY = {
     "HandDetection": "retarget.trackers.mediapipe_tracker",
     "MediaPipeHandTracker": "retarget.trackers.mediapipe_tracker",
     "resolve_hand_landmarker_model": "retarget.trackers.mediapipe_tracker",
+    "PrefetchedVideo": "retarget.trackers.video",
     "VideoFrame": "retarget.trackers.video",
     "VideoSource": "retarget.trackers.video",
 }
@@ -64,6 +65,7 @@ __all__ = [
     "HandTracker",
     "MediaPipeHandTracker",
     "OperatorHandFrame",
+    "PrefetchedVideo",
     "VideoFrame",
     "VideoSource",
     "default_intrinsics",

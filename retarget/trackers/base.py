@@ -16,7 +16,8 @@ from retarget.mano_frame import to_mano_frame
 
 # wrist-pose estimation methods (reported by `estimate_wrist_pose`)
 POSE_FROM_DEPTH = "depth"
-POSE_FROM_PNP = "pnp"
+POSE_FROM_PNP = "pnp"  # no depth given: the monocular fit
+POSE_DEPTH_MISSING = "pnp_depth_missing"  # depth given, but no valid reading at the wrist: fell back to the fit
 
 # The clock a tracker stamps `host_time_ns` with unless it is given one. Recording passes the process clock
 # (`adaptac_collect.clock.now_ns`) so that operator frames share the time base of every other device.
@@ -86,6 +87,8 @@ def estimate_wrist_pose(
             undistorted = cv2.undistortPoints(image_points[WRIST].reshape(1, 1, 2), camera_matrix, dist)[0, 0]
             pose[:3, 3] = np.array([undistorted[0] * z, undistorted[1] * z, z])
             method = POSE_FROM_DEPTH
+        else:
+            method = POSE_DEPTH_MISSING
     return pose, method
 
 
@@ -132,12 +135,12 @@ def tracked_frame(
         return nan_frame(timestamp_ns, handedness, score, image, clock_ns)
     h, w = image_rgb.shape[:2]
     try:
-        pose, _ = estimate_wrist_pose(
+        pose, method = estimate_wrist_pose(
             landmarks_3d, keypoints_2d, rotation, (w, h), config.wrist_pose, intrinsics, depth
         )
     except (RuntimeError, cv2.error):
         # The hand shape is still good for the fingers; a NaN pose makes the arm mapping hold its target.
-        pose = np.full((4, 4), np.nan)
+        pose, method = np.full((4, 4), np.nan), ""
     return OperatorHandFrame(
         keypoints_3d=keypoints_mano,
         keypoints_2d=np.asarray(keypoints_2d, dtype=np.float64),
@@ -148,6 +151,7 @@ def tracked_frame(
         host_time_ns=int(clock_ns()),
         device_time_ns=int(timestamp_ns),
         image=image,
+        wrist_source=method,
     )
 
 

@@ -63,22 +63,35 @@ class MediaPipeHandTracker(HandTracker):
         from mediapipe.tasks.python.core.base_options import BaseOptions
 
         self._mp = mp
-        options = vision.HandLandmarkerOptions(
-            base_options=BaseOptions(model_asset_path=str(self.model_path)),
-            running_mode=vision.RunningMode.VIDEO,
-            num_hands=mp_cfg.num_hands,
+        self._vision, self._base_options = vision, BaseOptions
+        self._landmarker = self._create(mp_cfg.num_hands)
+        # The two-hand landmarker that takes over while the one-hand one tracks the other side (None when unused).
+        self._fallback = None
+        self.fallback_frames = 0  # frames tracked by the two-hand fallback
+        self._last_ms: int | None = None
+
+    def _create(self, num_hands: int):
+        mp_cfg = self.config.mediapipe
+        options = self._vision.HandLandmarkerOptions(
+            base_options=self._base_options(model_asset_path=str(self.model_path)),
+            running_mode=self._vision.RunningMode.VIDEO,
+            num_hands=num_hands,
             min_hand_detection_confidence=mp_cfg.min_hand_detection_confidence,
             min_hand_presence_confidence=mp_cfg.min_hand_presence_confidence,
             min_tracking_confidence=mp_cfg.min_tracking_confidence,
         )
         try:
-            self._landmarker = vision.HandLandmarker.create_from_options(options)
+            return self._vision.HandLandmarker.create_from_options(options)
         except (RuntimeError, ValueError) as exc:
             raise RuntimeError(
                 f"MediaPipe could not load the hand landmarker model {self.model_path}: {exc}. Re-download it from "
                 f"{HAND_LANDMARKER_URL}."
             ) from exc
-        self._last_ms: int | None = None
+
+    @property
+    def fallback_active(self) -> bool:
+        """The two-hand landmarker is tracking (the one-hand one had locked on the other side)."""
+        return self._fallback is not None
 
     def _video_timestamp_ms(self, timestamp_ns: int) -> int:
         """VIDEO mode needs strictly increasing milliseconds: equal or earlier stamps are nudged forward."""
@@ -89,13 +102,34 @@ class MediaPipeHandTracker(HandTracker):
         return ms
 
     def detect(self, image_rgb: np.ndarray, timestamp_ns: int) -> list[HandDetection]:
-        """All hands MediaPipe finds in the frame (any side)."""
+        """The hands MediaPipe finds in the frame (any side; at most `num_hands`, or two while the fallback runs)."""
         if self._landmarker is None:
             raise RuntimeError("MediaPipeHandTracker is closed")
         image_rgb = check_image(image_rgb)
-        h, w = image_rgb.shape[:2]
         image = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=image_rgb)
-        result = self._landmarker.detect_for_video(image, self._video_timestamp_ms(timestamp_ns))
+        stamp_ms = self._video_timestamp_ms(timestamp_ns)
+        if self._fallback is not None:
+            detections = self._detections(self._fallback.detect_for_video(image, stamp_ms), image_rgb)
+            self.fallback_frames += 1
+            if len(detections) == 1 and detections[0].handedness == self.side:
+                # The other hand has left. The one-hand landmarker sees this frame too, so it loses the hand it was
+                # locked on here and detects the requested one on the next frame (not one frame later).
+                self._fallback.close()
+                self._fallback = None
+                self._landmarker.detect_for_video(image, stamp_ms)
+            return detections
+        detections = self._detections(self._landmarker.detect_for_video(image, stamp_ms), image_rgb)
+        mp_cfg = self.config.mediapipe
+        if (mp_cfg.two_hand_fallback and mp_cfg.num_hands == 1 and detections
+                and all(d.handedness != self.side for d in detections)):
+            # Locked on the other hand: look for both until the requested one is alone again.
+            self._fallback = self._create(2)
+            detections = self._detections(self._fallback.detect_for_video(image, stamp_ms), image_rgb)
+            self.fallback_frames += 1
+        return detections
+
+    def _detections(self, result, image_rgb: np.ndarray) -> list[HandDetection]:
+        h, w = image_rgb.shape[:2]
         detections = []
         for landmarks, world, handedness in zip(
             result.hand_landmarks, result.hand_world_landmarks, result.handedness, strict=True
@@ -136,9 +170,11 @@ class MediaPipeHandTracker(HandTracker):
         )  # fmt: skip
 
     def close(self) -> None:
-        if getattr(self, "_landmarker", None) is not None:
-            self._landmarker.close()
-            self._landmarker = None
+        for name in ("_landmarker", "_fallback"):
+            landmarker = getattr(self, name, None)
+            if landmarker is not None:
+                landmarker.close()
+                setattr(self, name, None)
 
     def __del__(self):
         # At interpreter shutdown MediaPipe's C API may already be gone.

@@ -26,6 +26,9 @@ class OperatorHandFrame:
     host_time_ns: int  # the tracker's clock (`clock_ns`) when the frame was tracked
     device_time_ns: int  # the stamp the frame was given to `track` with
     image: np.ndarray | None = field(default=None, repr=False)  # the frame it was tracked on, if kept
+    # How the wrist position was found: "depth" (the RGB-D reading at the wrist), "pnp" (monocular fit, no depth),
+    # "pnp_depth_missing" (depth given but no valid reading at the wrist: fell back to the fit); "" untracked.
+    wrist_source: str = ""
 
 
 __all__ = ["ClockNs", "OperatorHandFrame"]

@@ -86,3 +86,69 @@ class VideoSource:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class PrefetchedVideo:
+    """A `VideoSource` decoded ahead on its own thread (up to `frames` waiting), so decoding overlaps tracking:
+    the tracker's thread then spends its time in the tracker only. Same interface as `VideoSource`; a decoding error
+    is raised from `read()`."""
+
+    def __init__(self, video: VideoSource, frames: int = 2):
+        import queue
+        import threading
+
+        if frames < 1:
+            raise ValueError(f"prefetch needs at least 1 frame of room, got {frames}")
+        self.video = video
+        self.source, self.is_camera, self.fps = video.source, video.is_camera, video.fps
+        self.width, self.height, self.frame_count = video.width, video.height, video.frame_count
+        self._queue: queue.Queue = queue.Queue(maxsize=frames)
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self._ended = False
+        self._thread = threading.Thread(target=self._decode, name="video-prefetch", daemon=True)
+        self._thread.start()
+
+    def _decode(self) -> None:
+        import queue
+
+        try:
+            while not self._stop.is_set():
+                frame = self.video.read()
+                while not self._stop.is_set():
+                    try:
+                        self._queue.put(frame, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if frame is None:
+                    return
+        except BaseException as exc:  # noqa: BLE001 - handed to the reader
+            self._error = exc
+            self._queue.put(None)
+
+    def read(self) -> VideoFrame | None:
+        if self._ended:
+            return None
+        frame = self._queue.get()
+        if frame is None:
+            self._ended = True
+            if self._error is not None:
+                raise self._error
+        return frame
+
+    def __iter__(self):
+        while (frame := self.read()) is not None:
+            yield frame
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        if not self._thread.is_alive():
+            self.video.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
