@@ -182,10 +182,10 @@ class _Salvage:
             except StructureDamage as exc:
                 if opcode == Opcode.CHUNK:
                     self.report.chunks_dropped += 1
-                # Trust the record's length only when a record provably follows it (else the length itself may be
-                # what the damage hit).
-                target = end if self._fits(end) or end == self.size else self.resync(position)
-                position = self.skip_to(position, target, f"a damaged {Opcode(opcode).name.lower()} record: {exc}")
+                # Never trust a damaged record's length (the damage may be in it): go on from the next record that
+                # proves itself.
+                position = self.skip_to(position, self.resync(position),
+                                        f"a damaged {Opcode(opcode).name.lower()} record: {exc}")
                 continue
             position = end
 
