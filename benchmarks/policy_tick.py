@@ -23,6 +23,7 @@ table says when it was used. No wall-clock figure is asserted by the tests.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -57,7 +58,8 @@ class _NoSamples:
 
 def checkpoint_overrides(size: str, diffusion_steps: int | None, out: Path) -> list[str]:
     values = ["data.dataset_root=null", "data.episodes=[unused.mcap]", "data.num_workers=0", "data.workspace=sim",
-              "device=cpu", "batch_size=1", "steps=1", "epochs=null", "ema_enabled=true", f"output_dir={out}"]
+              "device=cpu", "batch_size=1", "steps=1", "epochs=null", "ema_enabled=true", f"output_dir={out}",
+              "model.tactile_pretrained=null", "optimizer.tactile_lr=1e-3"]  # random weights: nothing to pretrain
     if diffusion_steps:
         values += [f"model.overrides.action_head.diffusion.inference_steps={diffusion_steps}",
                    f"model.overrides.force_head.diffusion.inference_steps={diffusion_steps}"]
@@ -73,6 +75,7 @@ def write_checkpoint(work: Path, size: str, diffusion_steps: int | None, log=pri
         log(f"checkpoint: {last} (cached)")
         return last
     from policy.data.normalize import ActionNormalizer
+    from policy.data_config import NormalizationConfig
     from policy.training import Trainer, build_policy_config, load_train_config
     from policy.training.config import build_data_config
     from retarget.hand_model import LeapHandModel
@@ -81,7 +84,8 @@ def write_checkpoint(work: Path, size: str, diffusion_steps: int | None, log=pri
     config = load_train_config(CONFIGS[size], checkpoint_overrides(size, diffusion_steps, out))
     data_config = build_data_config(config, build_policy_config(config, with_pretrained=False))
     hand = LeapHandModel("right")
-    normalizer = ActionNormalizer.from_config(data_config, hand.lower, hand.upper)
+    workspace_bounds = dataclasses.replace(data_config, normalization=NormalizationConfig("workspace"))
+    normalizer = ActionNormalizer.from_config(workspace_bounds, hand.lower, hand.upper)
     trainer = Trainer(config, dataset=_NoSamples(config.batch_size, normalizer), quiet=True)
     try:
         trainer.save()

@@ -54,6 +54,7 @@ def trainer_for(episodes, cache: Path, out: Path, size: str, voxel: float, batch
         "data.dataset_root=null", f"data.episodes=[{', '.join(map(str, episodes))}]", f"data.cache_dir={cache}",
         f"output_dir={out}", f"model.size={size}", f"data.config.voxel_size_m={voxel}", f"batch_size={batch}",
         f"device={device}", f"data.num_workers={workers}", "steps=1000000", f"data.config.augmentation.enabled={str(augment).lower()}",
+        "model.tactile_pretrained=null",  # the step time is measured, not what the encoder starts from
     ]
     if size == "full":  # the paper rows' head (epsilon prediction) and recipe
         overrides += ["model.overrides={}", "optimizer.betas=[0.95, 0.999]"]

@@ -1,14 +1,20 @@
-# Paper row "FoAR" (variant foar): + tactile gated by a contact classifier on a hand-set net-force threshold (task-specific in the paper:
-#   set model.overrides.contact_gating.force_threshold_newton for your task).
+# Paper row "FoAR" (variant foar): + tactile gated by a contact classifier (its own MLPs on the observed taxel forces
+#   and net force); contact labels from a per-task net-force threshold chosen from the data at the start of training
+#   (Otsu's split of the force magnitudes; set model.overrides.contact_gating.force_threshold_newton to fix it), and
+#   FoAR's evaluation-time switch to the contact buffer at p >= 0.9.
 # Full-size model and the released training recipe (POLICY.md: AdapTac/RISE train.py). Train with
 #   adaptac-train --config configs/foar.yaml data.dataset_root=episodes/<task>
 #   torchrun --nproc_per_node <GPUs> -m policy.train --config configs/foar.yaml data.dataset_root=...
 model:
   variant: foar
   size: full
-  # The 3DTacDex-pretrained tactile GAT (adaptac-collect pretrain-tactile --size full ...); null trains it from scratch
-  # (then raise optimizer.tactile_lr: 1e-5 is AdapTac's fine-tuning rate for a pretrained encoder).
-  tactile_pretrained: null
+  # Net forces enter the model divided by this; null = from the data (largest net force x 1.1), so that the force
+  # head's clipped range covers every force of the task. AdapTac's code fixes it at 5 N.
+  net_force_scale_newton: null
+  # The tactile GAT starts 3DTacDex-pretrained: "auto" pretrains it on every episode of the dataset (failed and
+  # unlabelled ones included; see tactile_pretraining) as the run's first step; or the path of an encoder from
+  # `adaptac-collect pretrain-tactile`. null = random, which with tactile_lr 1e-5 stays nearly random (warned).
+  tactile_pretrained: auto
 data:
   dataset_root: episodes
   cache_dir: cache
@@ -28,7 +34,10 @@ schedule:
   warmup_steps: 1000
   min_lr_ratio: 0.0
 grad_clip_value: 5.0
-ema_enabled: true
+ema_enabled: false  # RISE / AdapTac train without EMA (their BatchNorm encoder); true averages BN statistics too
+tactile_pretraining:  # 3DTacDex's recipe (Adam 1e-3, batch 512); model.tactile_pretrained: auto runs it
+  steps: 10000
+  batch_size: 512
 force_loss_schedule:  # AdapTac: force-loss weight 0 until 50 % of training, linear to 1 at 75 %
   start_fraction: 0.5
   full_fraction: 0.75

@@ -5,6 +5,9 @@
 model:
   variant: rise
   size: full
+  # Net forces enter the model divided by this; null = from the data (largest net force x 1.1), so that the force
+  # head's clipped range covers every force of the task. AdapTac's code fixes it at 5 N.
+  net_force_scale_newton: null
 data:
   dataset_root: episodes
   cache_dir: cache
@@ -24,7 +27,7 @@ schedule:
   warmup_steps: 1000
   min_lr_ratio: 0.0
 grad_clip_value: 5.0
-ema_enabled: true
+ema_enabled: false  # RISE / AdapTac train without EMA (their BatchNorm encoder); true averages BN statistics too
 force_loss_schedule:  # AdapTac: force-loss weight 0 until 50 % of training, linear to 1 at 75 %
   start_fraction: 0.5
   full_fraction: 0.75

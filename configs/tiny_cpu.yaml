@@ -8,10 +8,14 @@
 # - the action head predicts the clean action (x0, "sample") instead of the noise (RISE: epsilon);
 # - Adam beta1 0.9 (RISE: 0.95), a constant learning rate after warmup (RISE: cosine to 0);
 # - the force loss is weighted from the start (AdapTac: 0 until 50 % of training, full at 75 %);
-# - 2 cm voxels (the sim scene has ~30k voxels at 5 mm, ~2.5k at 2 cm) and the sim camera's workspace crop.
+# - 2 cm voxels (the sim scene has ~30k voxels at 5 mm, ~2.5k at 2 cm) and the sim camera's workspace crop;
+# - a short tactile pretraining step (300 steps) and the tactile encoder trained at the policy's rate.
+# Like the paper configs it uses the paper's fusion equations, the data-derived force scale and the pretraining step.
 model:
   variant: ours
   size: tiny
+  tactile_pretrained: auto  # null: a random encoder (trained at tactile_lr below)
+  net_force_scale_newton: null
   overrides:
     action_head:
       diffusion:
@@ -27,7 +31,7 @@ batch_size: 8
 steps: 1000
 optimizer:
   lr: 1.0e-3
-  tactile_lr: 1.0e-3  # no pretrained encoder here: train it at the policy's rate
+  tactile_lr: 1.0e-3  # a short pretraining: fine-tune the encoder at the policy's rate
   betas: [0.9, 0.999]
 schedule:
   warmup_steps: 20
@@ -36,7 +40,11 @@ force_loss_schedule:
   start_fraction: 0.0
   full_fraction: 0.0
 grad_clip_value: 5.0
-ema_enabled: true
+ema_enabled: true  # averages the BatchNorm statistics with the weights (policy.models.ema)
+tactile_pretraining:
+  steps: 300
+  batch_size: 64
+  eval_every: 50
 seed: 233
 checkpoint_every: 250
 log_every: 10

@@ -53,22 +53,59 @@ def _rig_config(args, hand_side: str):
     return load_record_config(args.config, args.set).with_hand(hand_side)
 
 
+def rig_workspace(args, sim_config=None) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The TCP box of the rig the policy drives (base frame, m): the real rig's ``arm.workspace_lower_m/upper_m`` from
+    its RIG.yaml (+ --set), the sim rig's ``sim.arm.workspace_min/max``; --workspace-min/--workspace-max replace it."""
+    from adaptac_collect.errors import UsageError
+
+    if args.rig == "real":
+        from adaptac_collect import config_io
+        from adaptac_collect.devices.real_config import load_rig_config
+
+        if not args.config:
+            raise UsageError("--rig real needs --config RIG.yaml, the rig file (see examples/RIG.yaml)")
+        try:
+            arm = load_rig_config(args.config, args.set).arm
+        except config_io.ConfigError as exc:
+            raise UsageError(str(exc)) from exc
+        if arm is None:
+            raise UsageError(f"{args.config} has no arm section; the policy drives an arm")
+        lower, upper = tuple(arm.workspace_lower_m), tuple(arm.workspace_upper_m)
+    else:
+        lower, upper = tuple(sim_config.arm.workspace_min), tuple(sim_config.arm.workspace_max)
+    lower = tuple(args.workspace_min) if args.workspace_min else lower
+    upper = tuple(args.workspace_max) if args.workspace_max else upper
+    if any(lo >= hi for lo, hi in zip(lower, upper)):
+        raise UsageError(f"the TCP workspace box {lower} .. {upper} is empty on some axis")
+    return lower, upper
+
+
+def controller_config(args, lockstep: bool, workspace) -> object:
+    """run-policy's PolicyControllerConfig: rate, re-planning, ensembling, the rig's box and the rotation limit."""
+    import math
+
+    from adaptac_collect.session.policy_controller import PolicyControllerConfig
+
+    step = math.radians(args.max_rotation_step_deg) if args.max_rotation_step_deg > 0 else None
+    return PolicyControllerConfig(rate_hz=args.rate, replan_every=args.replan_every, ensemble=args.ensemble,
+                                  asynchronous=not lockstep, workspace_lower_m=workspace[0],
+                                  workspace_upper_m=workspace[1], max_rotation_step_rad=step)
+
+
 def _rollout_setup(args, policy, config, rollout: int, lockstep: bool, results: list):
     """One rollout's rig, taps, controller and lift check (results[rollout] gets the check's outcome)."""
     from adaptac_collect.errors import UsageError
     from adaptac_collect.session import rigs
-    from adaptac_collect.session.policy_controller import (
-        LatestSamples,
-        PolicyController,
-        PolicyControllerConfig,
-        tap_devices,
-    )
+    from adaptac_collect.session.policy_controller import LatestSamples, PolicyController, tap_devices
     from adaptac_collect.session.runner import EpisodeSetup
 
+    sim_config = config.for_episode(rollout).sim if config is not None else None
+    workspace = rig_workspace(args, sim_config)
+    policy.set_workspace(*workspace)
     if args.rig == "real":
         rig = rigs.build_real_rig(args.config, args.set)
     else:
-        rig = rigs.build_sim_rig(config.for_episode(rollout).sim)
+        rig = rigs.build_sim_rig(sim_config)
     try:
         if rig.hand_side != policy.hand_side:
             raise UsageError(f"the policy drives a {policy.hand_side} hand but the rig has a {rig.hand_side} hand")
@@ -89,9 +126,8 @@ def _rollout_setup(args, policy, config, rollout: int, lockstep: bool, results: 
     except (ValueError, KeyError) as exc:
         rig.close()
         raise UsageError(str(exc)) from exc
-    controller_config = PolicyControllerConfig(rate_hz=args.rate, replan_every=args.replan_every,
-                                               ensemble=args.ensemble, asynchronous=not lockstep)
-    controller = PolicyController(policy, latest, devices.cameras[camera_name], camera_name, controller_config)
+    controller = PolicyController(policy, latest, devices.cameras[camera_name], camera_name,
+                                  controller_config(args, lockstep, workspace))
     result: dict = {"controller": controller}
     results.append(result)
 
@@ -242,6 +278,13 @@ def register(sub) -> None:
     run.add_argument("--ensemble", choices=("act", "new", "avg"), default="act", help="temporal ensembling")
     run.add_argument("--seed", type=int, default=0, help="diffusion sampling seed")
     run.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
+    run.add_argument("--workspace-min", dest="workspace_min", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                     help="TCP box lower corner, base frame (m); default: the rig's (real: arm.workspace_lower_m of "
+                          "RIG.yaml, sim: sim.arm.workspace_min)")
+    run.add_argument("--workspace-max", dest="workspace_max", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                     help="TCP box upper corner (default: the rig's)")
+    run.add_argument("--max-rotation-step-deg", dest="max_rotation_step_deg", type=float, default=180 / 16,
+                     help="largest TCP orientation change per policy step (RISE: pi/16 = 11.25 deg; 0: no limit)")
     run.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     run.add_argument("--rollouts", type=int, default=1,
                      help="rollouts in a row, one episode each; the sim rig's seed advances by one per rollout")

@@ -9,9 +9,12 @@ The paper's rows (Tables I-III) and what each variant is:
 - ``rise`` (RISE): point cloud only: sparse encoder -> readout (512) -> U-Net action head.
 - ``3dtacdex_p`` (3DTacDex-P): + pretrained-GAT tactile feature, fused by concatenation (1024-D condition).
 - ``foar`` (FoAR): + tactile feature gated by a contact classifier, p * tac + (1 - p) * a learned "no contact"
-  token, concatenated with the visual feature. BCE (weight 10) on labels from a hand-set net-force threshold over
-  the observed + future window. FoAR classifies from an RGB image and the F/T history; our batches carry no image,
-  so the classifier reads the shared point-cloud and tactile features.
+  token, concatenated with the visual feature. As in FoAR's code the classifier is its own network on the raw
+  signals (FoAR: an RGB ResNet18 + an MLP on the F/T window; here: MLPs on the observed taxel forces and the observed
+  net force, since our batches carry no image), so its BCE (weight 10) trains only the classifier; the policy loss
+  reaches it through p (FoAR does not detach p). Labels: net-force magnitude above a per-task threshold anywhere in
+  the observed + future window; the threshold is chosen from the training data (``contact_threshold_from_data``)
+  unless set. At evaluation p >= 0.9 switches to FoAR's contact buffer (``policy.inference``).
 - ``ours_wo_ffpg_fgaf`` (Ours w/o FFPG & FGAF): no future force prediction and guidance (FFPG) and no force-guided
   attention fusion (FGAF) leaves concatenation, i.e. 3DTacDex-P (the paper's numbers for the two rows are equal).
 - ``ours_wo_ffpg`` (Ours w/o FFPG; Table III's "Ours w/o FFP & FFG"): FGAF whose query is the observed net force
@@ -179,31 +182,47 @@ class ForceHeadConfig:
     attention_dropout: float = 0.3
     causal: bool = True
     diffusion: DiffusionConfig = DiffusionConfig(prediction_type="sample")
-    # Guide with the force head's output without letting the policy loss train the force head (the release does not
-    # detach; kept as an option).
-    detach_guide: bool = False
+
+
+FusionVariant = Literal["paper", "released"]
 
 
 @dataclass(frozen=True)
 class FusionConfig:
-    """Force-guided attention fusion (one cross-attention decoder layer, post-norm, as released)."""
+    """Force-guided attention fusion.
 
+    ``paper`` (default; Sec. III-A/B): e^F = g_F(force), e^pc = g_pc(f^pc), e^tac = g_tac(f^tac) with g_* two-layer
+    MLPs; Q = e^F W_Q, K = [e^pc, e^tac] W_K, V = [e^pc, e^tac] W_V; (alpha_pc, alpha_tac) = softmax(Q K^T / sqrt(d_k));
+    f^fuse = alpha_pc V_pc + alpha_tac V_tac (per head, heads concatenated; one head is the equation as printed).
+    ``released`` (AdapTac's fuse_network.py): single Linear projections and one post-norm nn.TransformerDecoderLayer
+    (residual to the force query, LayerNorm, feed-forward, LayerNorm, 8 heads); the force embedding then reaches the
+    action head through the residual as well as through the attention weights.
+    """
+
+    variant: FusionVariant = "paper"
     hidden_dim: int = 512
-    heads: int = 8
-    feedforward_dim: int = 512
-    dropout: float = 0.1
+    heads: int = 1  # the paper's one softmax over the two tokens; the released decoder layer uses 8
+    feedforward_dim: int = 512  # released variant only
+    dropout: float = 0.1  # released variant only (the paper's equations have none)
+
+    def __post_init__(self):
+        if self.variant not in ("paper", "released"):
+            raise ValueError(f"fusion_attention.variant must be 'paper' or 'released', got {self.variant!r}")
 
 
 @dataclass(frozen=True)
 class ContactGatingConfig:
-    """FoAR-style contact classifier and gating."""
+    """FoAR's contact classifier, gating and evaluation-time switch (POLICY.md section 3)."""
 
-    force_threshold_newton: float = 8.0  # task-specific in the paper; FoAR's default
-    classifier_hidden: tuple[int, ...] = (256,)
-    loss_weight: float = 10.0
-    # FoAR's classifier is a separate network (own RGB ResNet18); here it reads the shared encoders' features and, by
-    # default, trains them jointly. Detaching makes it a probe on features that move under it as the policy trains.
-    detach_features: bool = False
+    # Contact label threshold on the net-force magnitude. Task-specific (FoAR and the AdapTac paper set it per task);
+    # None: chosen from the training data at the start of training (``contact_threshold_from_data``).
+    force_threshold_newton: float | None = None
+    taxel_force_hidden: tuple[int, ...] = (128, 256)  # MLP on the observed taxel forces (FoAR: 6*200 -> 128 -> 256)
+    net_force_hidden: tuple[int, ...] = (64,)  # MLP on the observed net force
+    loss_weight: float = 10.0  # FoAR's alpha
+    eval_probability_threshold: float = 0.9  # FoAR eval.py cls_threshold: p at or above it -> the contact buffer
+    reactive_step_m: float = 0.006  # FoAR eval.py epsilon: push along the planned motion while not yet in contact
+    reactive_lookahead: int = 5  # actions whose mean position sets the push direction (FoAR: first 5)
 
 
 @dataclass(frozen=True)
@@ -239,7 +258,9 @@ class PolicyConfig:
     force_head: ForceHeadConfig = ForceHeadConfig()
     action_head: ActionHeadConfig = ActionHeadConfig()
     force_loss_weight: float = 10.0  # alpha in L = L_pi + alpha * L_ffp
-    net_force_scale_newton: float = 5.0  # net forces enter the model divided by this (AdapTac net_force_scale)
+    # Net forces enter the model divided by this, so that the force head's clipped range [-1, 1] covers them. Training
+    # sets it from the dataset's largest net force (``force_scale_from_data``); 5 N is AdapTac's fixed net_force_scale.
+    net_force_scale_newton: float = 5.0
     obs_steps: int = OBS_STEPS
     learning_rate: float = 3e-4
 
@@ -315,8 +336,8 @@ def _tiny_parts() -> dict:
             readout=ReadoutConfig(hidden_dim=32, heads=2, encoder_layers=1, decoder_layers=1, feedforward_dim=64),
         ),
         tactile=TactileConfig(hidden_per_head=4, heads=2, output_dim=32),
-        fusion_attention=FusionConfig(hidden_dim=32, heads=2, feedforward_dim=32),
-        contact_gating=ContactGatingConfig(classifier_hidden=(16,)),
+        fusion_attention=FusionConfig(hidden_dim=32, feedforward_dim=32),
+        contact_gating=ContactGatingConfig(taxel_force_hidden=(32, 16), net_force_hidden=(16,)),
         force_head=ForceHeadConfig(
             future_horizon=4,
             layers=2,

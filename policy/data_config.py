@@ -35,11 +35,14 @@ Vec3 = tuple[float, float, float]
 class NormalizationConfig:
     """Action normalisation to [-1, 1] per dimension (``policy.data.normalize.ActionNormalizer``).
 
-    AdapTac (utils/normalization.py): xyz by fixed bounds = the workspace crop widened by 5 cm on each side
-    (TRANS_MIN/MAX), hand joints by the joint limits, rot6d left raw. ``"dataset"`` uses the per-dimension min/max
-    of the (unaugmented) actions of the dataset instead (Diffusion Policy's 'limits' mode)."""
+    xyz: ``"dataset"`` (default): the per-axis min/max of the dataset's (unaugmented) TCP positions widened by
+    ``translation_margin_m`` and, with augmentation on, by its largest translation (Diffusion Policy's 'limits' mode
+    plus RISE's advice to extend the range beyond the data for augmentation). ``"workspace"``: AdapTac's fixed
+    TRANS_MIN/MAX = the workspace crop widened by the margin; a TCP outside it normalises beyond +-1, which the
+    clipped sampler can never output, so building such a normaliser warns. Hand joints by the joint limits, rot6d
+    left raw (both as AdapTac)."""
 
-    translation_bounds: Literal["workspace", "dataset"] = "workspace"
+    translation_bounds: Literal["workspace", "dataset"] = "dataset"
     translation_margin_m: float = 0.05  # TRANS range = crop +- 5 cm in AdapTac
     joint_bounds: Literal["limits", "dataset"] = "limits"
     range_eps: float = 1e-4  # dimensions whose range is below this are centred, not scaled (DP)

@@ -14,12 +14,20 @@
   cover it, oldest first, i = age rank; RISE's ``ensemble_mode act``, k = 0.01) and the ensembled actions of the next
   ``replan_every`` steps are returned. The caller executes them one per control period and calls ``act`` again.
 - Actions are clamped before they leave: hand joints to the LEAP model's limits (``retarget.hand_model``), the TCP
-  position to a base-frame workspace box. The arm and hand drivers apply their own safety limits on top.
+  position to a base-frame workspace box: the rig's (``run-policy`` sets it from the rig config, ``set_workspace``),
+  the sim rig's arm workspace by default. The session's ``PolicyController`` clamps again and limits the rotation per
+  tick; the arm and hand drivers apply their own safety limits on top.
+- FoAR (``contact_probability`` in the model's info) switches buffers at evaluation as its eval.py does: p below
+  ``eval_probability_threshold`` (0.9) plans into the free-motion buffer; at or above it into the contact buffer, and
+  while the measured net force is still below the contact threshold the chunk is pushed ``reactive_step_m`` (6 mm)
+  along its planned direction of motion. ``PolicyDecision.info["ensemble_buffer"]`` names the buffer; chunks are
+  blended within a buffer only.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +48,8 @@ from policy.models import AdapTacPolicy
 from policy.models import batch as contract
 
 Vec3 = tuple[float, float, float]
+DEFAULT_BUFFER = "default"  # the one ensemble of every variant but FoAR
+FREE_BUFFER, CONTACT_BUFFER = "free", "contact"  # FoAR's two (eval.py: the normal and the force buffer)
 
 
 class ObservationError(ValueError):
@@ -146,12 +156,14 @@ class Policy:
         self.hand_side = hand_side
         self.config = config
         self.source = source
+        self._force_range_warned = False
         self.horizon = model.cfg.action_head.horizon
         if config.replan_every > self.horizon:
             raise ValueError(f"replan_every ({config.replan_every}) exceeds the action horizon ({self.horizon})")
         hand = hand_model(hand_side)
         self.joint_lower, self.joint_upper = np.asarray(hand.lower), np.asarray(hand.upper)
-        self.ensembler = TemporalEnsembler(config.ensemble, config.ensemble_k)
+        self._ensemblers: dict[str, TemporalEnsembler] = {}
+        self._buffer = DEFAULT_BUFFER
         self._builders: dict[bytes, ObservationBuilder] = {}
         self._generator: torch.Generator | None = None
         self.reset()
@@ -171,9 +183,22 @@ class Policy:
     def name(self) -> str:
         return self.model.cfg.name
 
+    @property
+    def ensembler(self) -> TemporalEnsembler:
+        """The ensemble of the buffer the newest plan went to (FoAR has two; every other variant one)."""
+        if self._buffer not in self._ensemblers:
+            self._ensemblers[self._buffer] = TemporalEnsembler(self.config.ensemble, self.config.ensemble_k)
+        return self._ensemblers[self._buffer]
+
+    def set_workspace(self, lower_m, upper_m) -> None:
+        """Clamp TCP targets into this base-frame box (the rig's, e.g. RigConfig.arm.workspace_lower_m/upper_m)."""
+        self.config = dataclasses.replace(self.config, tcp_workspace_min_m=tuple(float(v) for v in lower_m),
+                                          tcp_workspace_max_m=tuple(float(v) for v in upper_m))
+
     def reset(self) -> None:
-        """Start a new episode: empty ensemble, step 0, sampling noise re-seeded."""
-        self.ensembler.reset()
+        """Start a new episode: empty ensembles, step 0, sampling noise re-seeded."""
+        self._ensemblers.clear()
+        self._buffer = DEFAULT_BUFFER
         self.step = 0
         if self.config.seed is not None:
             self._generator = torch.Generator(self.device).manual_seed(self.config.seed)
@@ -190,9 +215,19 @@ class Policy:
         """The model sample of an observation (the dataset's features; see ``ObservationBuilder``)."""
         return self.builder(obs.intrinsics, obs.base_from_camera).build(obs)
 
+    def _check_force_range(self, samples: list[dict]) -> None:
+        cfg = self.model.cfg
+        covered = cfg.net_force_scale_newton * cfg.force_head.diffusion.clip_sample_range
+        largest = max(float(np.linalg.norm(s[contract.OBS_NET_FORCE])) for s in samples)
+        if largest > covered and not self._force_range_warned:
+            self._force_range_warned = True
+            warnings.warn(f"the observed net force {largest:.1f} N exceeds the +-{covered:.1f} N the policy's force "
+                          "scale covers (the training data's range): its force predictions saturate", stacklevel=3)
+
     @torch.no_grad()
     def predict(self, samples: list[dict]) -> tuple[np.ndarray, dict]:
         """Model samples -> (normalised camera-frame chunks (B, H, 25), info with numpy values)."""
+        self._check_force_range(samples)
         batch = contract.collate(samples)
         batch = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         action, info = self.model.predict_action(batch, generator=self._generator)
@@ -213,6 +248,7 @@ class Policy:
         sample = self.model_inputs(obs)
         normalized, info = self.predict([sample])
         actions = self._held_where_degenerate(self.to_base_actions(normalized[0], obs.base_from_camera), obs)
+        actions, self._buffer = self._contact_gated(actions, sample, info, obs)
         return self._decision(actions, sample, info, normalized[0], obs)
 
     def act(self, obs: Observation) -> PolicyDecision:
@@ -221,12 +257,32 @@ class Policy:
         sample = self.model_inputs(obs)
         normalized, info = self.predict([sample])
         plan = self._held_where_degenerate(self.to_base_actions(normalized[0], obs.base_from_camera), obs)
+        plan, self._buffer = self._contact_gated(plan, sample, info, obs)
         self.ensembler.add(self.step, plan)
         steps = range(self.step, self.step + self.config.replan_every)
         actions = np.stack([self.ensembler.action(s) for s in steps])
         self.step += self.config.replan_every
         self.ensembler.prune(self.step)
         return self._decision(actions, sample, info, normalized[0], obs)
+
+    def _contact_gated(self, actions: np.ndarray, sample: dict, info: dict, obs: Observation) -> tuple[np.ndarray, str]:
+        """FoAR's evaluation-time switch (module docstring) -> (actions, buffer name); other variants pass through."""
+        probability = info.get("contact_probability")
+        if probability is None:
+            return actions, DEFAULT_BUFFER
+        gating = self.model.cfg.contact_gating
+        if float(probability[0]) < gating.eval_probability_threshold:
+            return actions, FREE_BUFFER
+        if float(np.linalg.norm(sample[contract.OBS_NET_FORCE])) < gating.force_threshold_newton:
+            # Contact predicted but not yet felt: push the chunk along its planned direction of motion.
+            direction = actions[: gating.reactive_lookahead, 0:3].mean(axis=0) - np.asarray(obs.arm.tcp_pose[:3])
+            norm = float(np.linalg.norm(direction))
+            if norm > 1e-9:
+                actions = actions.copy()
+                actions[:, 0:3] += gating.reactive_step_m * direction / norm
+                actions[:, 0:3] = np.clip(actions[:, 0:3], self.config.tcp_workspace_min_m,
+                                          self.config.tcp_workspace_max_m)
+        return actions, CONTACT_BUFFER
 
     @staticmethod
     def _held_where_degenerate(actions: np.ndarray, obs: Observation) -> np.ndarray:
@@ -252,5 +308,7 @@ class Policy:
             observed_force=sample[contract.OBS_NET_FORCE].astype(np.float64),
             predicted_force=None if predicted is None else predicted[0].astype(np.float64),
             info={"plan": self.to_base_actions(normalized, obs.base_from_camera),
-                  "voxels": len(sample[contract.CLOUD_COORDS])},
+                  "voxels": len(sample[contract.CLOUD_COORDS]), "ensemble_buffer": self._buffer,
+                  **({"contact_probability": float(info["contact_probability"][0])}
+                     if info.get("contact_probability") is not None else {})},
         )

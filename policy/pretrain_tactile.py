@@ -50,6 +50,9 @@ class PretrainConfig:
     seed: int = 0
     device: str = "auto"
     out: str = "runs/tactile/encoder.pt"
+    # Curated datasets: which episodes (None: every label but discard, failures and play included; the objective
+    # needs touch, not success).
+    label: str | None = None
 
     def __post_init__(self):
         if bool(self.episodes) == bool(self.dataset_root):
@@ -82,14 +85,15 @@ class TactileFrames:
 
 
 def load_frames(config: PretrainConfig, log=print) -> TactileFrames:
-    """Every frame (inside the trims) with a defined net force, from the dataset cache (built if missing)."""
+    """Every frame (inside the trims) with a defined net force, from the dataset cache (built if missing); a curated
+    dataset contributes the episodes of ``config.label`` (default: all but the discarded)."""
     from policy.data.cache import ArrayFile
-    from policy.data.dataset import DatasetError, prepare_cache
+    from policy.data.dataset import DatasetError, prepare_cache, resolve_episodes
     from policy.training.config import DataSection
 
     data = config.data.with_workspace(config.workspace) if config.workspace else config.data
     source = DataSection(episodes=config.episodes, dataset_root=config.dataset_root).episode_source()
-    entries, report = prepare_cache(source, config.cache_dir, data)
+    entries, report = prepare_cache(resolve_episodes(source, label=config.label), config.cache_dir, data)
     parts = {k: [] for k in ("pad_poses", "taxel_forces", "tactile", "net_force")}
     for entry in entries:
         f = ArrayFile(entry.cache_file)

@@ -236,7 +236,7 @@ def test_taxel_graph_edges():
 # ---- normalisation -------------------------------------------------------------------------------------------------
 def test_normalise_denormalise_round_trip(tmp_path):
     model = LeapHandModel("right")
-    config = DataConfig().with_workspace("sim")
+    config = DataConfig(normalization=NormalizationConfig("workspace")).with_workspace("sim")
     normalizer = ActionNormalizer.from_config(config, model.lower, model.upper)
     lo, hi = config.translation_bounds_m
     assert np.allclose(lo, np.array(config.workspace_min_m) - 0.05)
@@ -269,6 +269,44 @@ def test_normalise_denormalise_round_trip(tmp_path):
     assert np.allclose(restored.normalize(clipped), mapped)
     assert np.allclose(ActionNormalizer.from_state_dict(normalizer.state_dict()).normalize(actions),
                        normalizer.normalize(actions))
+
+
+def test_xyz_bounds_come_from_the_data_and_fixed_bounds_warn_when_the_data_leave_them():
+    model = LeapHandModel("right")
+    low, high = np.full(25, -0.3), np.full(25, 0.3)
+    low[:3], high[:3] = (-0.5, -0.4, 0.3), (0.6, 0.2, 1.6)  # z reaches beyond the sim crop (+ 5 cm)
+    default = DataConfig().with_workspace("sim")  # translation_bounds: dataset (+ 5 cm margin)
+    fitted = ActionNormalizer.from_config(default, model.lower, model.upper, low, high)
+    np.testing.assert_allclose(fitted.low[:3], low[:3] - 0.05)
+    np.testing.assert_allclose(fitted.high[:3], high[:3] + 0.05)
+    extremes = np.stack([np.r_[low[:3], np.zeros(22)], np.r_[high[:3], np.zeros(22)]])
+    assert np.abs(fitted.normalize(extremes)[:, :3]).max() < 1.0  # every TCP of the data is reachable
+    augmented = dataclasses.replace(default, augmentation=AugmentationConfig(enabled=True))
+    widened = ActionNormalizer.from_config(augmented, model.lower, model.upper, low, high)
+    np.testing.assert_allclose(widened.low[:3], low[:3] - 0.05 - 0.2)  # + the augmentation's translation
+    fixed = dataclasses.replace(default, normalization=NormalizationConfig("workspace"))
+    with pytest.warns(UserWarning, match="beyond the fixed normalisation bounds"):
+        ActionNormalizer.from_config(fixed, model.lower, model.upper, low, high)
+    inside_low, inside_high = np.r_[np.asarray(default.workspace_min_m), low[3:]], \
+        np.r_[np.asarray(default.workspace_max_m), high[3:]]
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ActionNormalizer.from_config(fixed, model.lower, model.upper, inside_low, inside_high)
+
+
+def test_force_scale_and_contact_threshold_from_the_data():
+    from policy.data.forces import contact_threshold_from_data, force_scale_from_data
+
+    assert force_scale_from_data(20.0) == pytest.approx(22.0) and force_scale_from_data(0.0) == 1.0
+    assert force_scale_from_data(20.0, clip_range=2.0) == pytest.approx(11.0)
+    rng = np.random.default_rng(0)
+    free = np.abs(rng.normal(0.0, 0.4, 400))  # free motion: sensor noise near 0 N
+    contact = rng.normal(9.0, 1.0, 150)  # grasping
+    threshold = contact_threshold_from_data(np.concatenate([free, contact]))
+    assert free.max() < threshold < contact.min()
+    assert np.isnan(contact_threshold_from_data(np.zeros(50)))  # no contact: nothing to choose from
 
 
 # ---- cache file ----------------------------------------------------------------------------------------------------

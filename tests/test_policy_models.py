@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 
 import pytest
 import torch
@@ -21,6 +23,7 @@ from policy.config import (
 from policy.models import (
     EMA,
     AdapTacPolicy,
+    ConcatFusion,
     ConditionalUnet1D,
     ContactGatingFusion,
     DiffusionHead,
@@ -64,34 +67,58 @@ def make_batch(cfg: PolicyConfig, n: int = 3, seed: int = 0) -> dict:
 
 
 # --------------------------------------------------------------------------------------------- configs
-def test_every_paper_row_has_a_variant_with_the_expected_structure():
-    expected = {
-        "RISE": ("vision_only", "none", "observed"),
-        "3DTacDex-P": ("concat", "none", "observed"),
-        "FoAR": ("contact_gating", "none", "observed"),
-        "Ours w/o FFPG & FGAF": ("concat", "none", "observed"),
-        "Ours w/o FFPG": ("force_attention", "none", "observed"),
-        "Ours w/o FFP & FFG, w OFP & OFG": ("force_attention", "observed", "observed"),
-        "Ours w/o FFG, w OFG": ("force_attention", "future", "observed"),
-        "Ours": ("force_attention", "future", "observed+predicted"),
-    }
-    got = {}
-    for variant in VARIANTS:
-        cfg = policy_config(variant)
-        got[paper_label(variant)] = (cfg.fusion, cfg.force_target, cfg.guide)
-    assert got == expected
+FOAR_TINY = policy_config("foar", size="tiny",
+                          contact_gating=ContactGatingConfig(force_threshold_newton=8.0, taxel_force_hidden=(32, 16),
+                                                             net_force_hidden=(16,)))
 
 
-def test_full_size_config_matches_the_released_sizes():
-    cfg = policy_config("ours")
-    assert cfg.vision.encoder.stage_channels == (64, 128, 256, 512) and cfg.vision.encoder.total_stride == 32
-    assert cfg.vision.readout.hidden_dim == 512 and cfg.vision.readout.max_tokens == 100
-    assert cfg.tactile.node_dim == 128 and cfg.tactile.layers == 3 and cfg.tactile.heads == 4
-    assert cfg.action_head.action_dim == 25 and cfg.action_head.horizon == 20
-    assert cfg.action_head.diffusion.train_timesteps == 100 and cfg.action_head.diffusion.inference_steps == 20
-    assert cfg.force_head.diffusion.prediction_type == "sample"
-    assert cfg.condition_dim == 512 and cfg.guide_frames == 1 + cfg.force_head.future_horizon
-    assert policy_config("3dtacdex_p").condition_dim == 1024 and policy_config("rise").condition_dim == 512
+def tiny_variant(variant: str) -> PolicyConfig:
+    return FOAR_TINY if variant == "foar" else policy_config(variant, size="tiny")
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_each_variant_builds_the_modules_its_paper_row_describes(variant):
+    """What each row's config builds: the modules present, the query's width, the condition fed to the U-Net."""
+    cfg = tiny_variant(variant)
+    model = AdapTacPolicy(cfg)
+    visual, tactile = cfg.vision.readout.hidden_dim, cfg.tactile.output_dim
+    assert (model.tactile is None) == (cfg.fusion == "vision_only")
+    assert (model.force_head is None) == (cfg.force_target == "none")
+    film = model.action_head.denoiser.blocks[0].film[1]
+    condition = film.in_features - cfg.action_head.step_embed_dim  # the U-Net's FiLM reads [step, condition]
+    if cfg.fusion == "force_attention":
+        assert isinstance(model.fusion, ForceGuidedAttentionFusion) and condition == cfg.fusion_attention.hidden_dim
+        query_in = model.fusion.force_proj[0].in_features  # g_F's first layer (the paper's MLP)
+        frames = {"observed": 1, "observed+predicted": 1 + cfg.force_horizon}[cfg.guide]
+        assert query_in == 3 * frames
+    elif cfg.fusion == "vision_only":
+        assert model.fusion is None and condition == visual
+    else:
+        assert condition == visual + tactile
+        assert isinstance(model.fusion, ContactGatingFusion if cfg.fusion == "contact_gating" else ConcatFusion)
+    if model.force_head is not None:
+        expected_horizon = cfg.force_head.future_horizon if cfg.force_target == "future" else 1
+        assert model.force_head.horizon == expected_horizon
+    # The paper's two rows that only differ in name build the same network.
+    if variant == "ours_wo_ffpg_fgaf":
+        twin = AdapTacPolicy(policy_config("3dtacdex_p", size="tiny"))
+        assert [tuple(v.shape) for v in model.state_dict().values()] == \
+            [tuple(v.shape) for v in twin.state_dict().values()]
+    assert paper_label(variant) in {label for label, _ in VARIANTS.values()}
+
+
+def test_full_size_model_has_the_released_widths():
+    """Built from policy_config("ours"): the sizes of AdapTac's released code (POLICY.md section 1)."""
+    model = AdapTacPolicy(policy_config("ours"))
+    stages = model.vision.backbone.stages
+    assert [stage[0].conv1.out_channels for stage in stages] == [64, 128, 256, 512]  # RISE's ResNet14 ...
+    assert [len(stage) for stage in stages] == [1, 1, 1, 1]  # ... one block per stage
+    reducer = [m for m in model.tactile.modules() if isinstance(m, torch.nn.Linear)][-1]
+    assert (reducer.in_features, reducer.out_features) == (120 * 128, 512)  # 3DTacDex's DimReducer
+    assert model.action_head.horizon == 20 and model.action_head.dim == 25
+    assert model.fusion.force_proj[0].in_features == 3 * (1 + 10) and model.fusion.heads == 1
+    assert model.action_head.scheduler.config.num_train_timesteps == 100
+    assert len(model.force_head.denoiser.layers) == 8
 
 
 def test_invalid_configs_are_rejected_with_a_reason():
@@ -210,25 +237,129 @@ def test_force_guided_attention_weights_sum_to_one_and_follow_the_force():
     torch.testing.assert_close(swapped["attention"], info["attention"].flip(0))
 
 
-def test_contact_gating_interpolates_between_tactile_and_no_contact_token():
-    gate = ContactGatingFusion(8, 8, ContactGatingConfig(classifier_hidden=(8,)))
-    visual, tactile = torch.randn(3, 8), torch.randn(3, 8)
-    fused, info = gate(visual, tactile)
-    p = info["contact_probability"][:, None]
-    assert fused.shape == (3, 16) and bool(((p > 0) & (p < 1)).all())
-    torch.testing.assert_close(fused[:, :8], visual)
-    torch.testing.assert_close(fused[:, 8:], p * tactile + (1 - p) * gate.no_contact)
+def _linear(x, layer):
+    return x @ layer.weight.T + (layer.bias if layer.bias is not None else 0.0)
 
 
-def test_foar_contact_labels_use_the_force_threshold():
-    model = AdapTacPolicy(policy_config("foar", size="tiny"))
-    h = TINY.force_head.future_horizon
+def _softmax2(a, b):
+    m = torch.maximum(a, b)
+    ea, eb = torch.exp(a - m), torch.exp(b - m)
+    return ea / (ea + eb), eb / (ea + eb)
+
+
+def test_paper_fusion_is_the_papers_equation_written_out_by_hand():
+    """Sec. III-A/B on 4-D tensors: e = g(x) two-layer MLPs, Q/K/V plain matrices, one softmax over the two tokens,
+    f = alpha_pc V_pc + alpha_tac V_tac; nothing of the force reaches f but through alpha."""
+    torch.manual_seed(1)
+    fusion = ForceGuidedAttentionFusion(5, 6, 3, FusionConfig(variant="paper", hidden_dim=4, heads=1)).eval()
+    visual, tactile, force = torch.randn(2, 5), torch.randn(2, 6), torch.randn(2, 3)
+
+    def g(x, net):  # Linear -> ReLU -> Linear
+        return _linear(torch.relu(_linear(x, net[0])), net[2])
+
+    e_f, e_pc, e_tac = g(force, fusion.force_proj), g(visual, fusion.visual_proj), g(tactile, fusion.tactile_proj)
+    w_q, w_k, w_v = fusion.q.weight.T, fusion.k.weight.T, fusion.v.weight.T
+    assert fusion.q.bias is None and fusion.k.bias is None and fusion.v.bias is None  # projection matrices
+    q = e_f @ w_q
+    score_pc = (q * (e_pc @ w_k)).sum(-1) / 2.0  # sqrt(d_k) = sqrt(4)
+    score_tac = (q * (e_tac @ w_k)).sum(-1) / 2.0
+    alpha_pc, alpha_tac = _softmax2(score_pc, score_tac)
+    expected = alpha_pc[:, None] * (e_pc @ w_v) + alpha_tac[:, None] * (e_tac @ w_v)
+    fused, info = fusion(visual, tactile, force)
+    torch.testing.assert_close(fused, expected)
+    torch.testing.assert_close(info["attention"], torch.stack([alpha_pc, alpha_tac], -1))
+    # f lies on the segment between V_pc and V_tac whatever the force: the force only moves the weights.
+    other, _ = fusion(visual, tactile, force * 10)
+    v_pc, v_tac = e_pc @ w_v, e_tac @ w_v
+    t = ((other - v_tac) * (v_pc - v_tac)).sum(-1) / ((v_pc - v_tac) ** 2).sum(-1)
+    torch.testing.assert_close(other, v_tac + t[:, None] * (v_pc - v_tac))
+
+
+def test_released_fusion_is_the_decoder_layer_written_out_by_hand():
+    """AdapTac's fuse_network.py (eval mode, 2 heads): Linear projections; per-head softmax; W_o; residual to the
+    force query; LayerNorm; ReLU feed-forward; LayerNorm."""
+    torch.manual_seed(2)
+    cfg = FusionConfig(variant="released", hidden_dim=4, heads=2, feedforward_dim=6)
+    fusion = ForceGuidedAttentionFusion(5, 6, 3, cfg).eval()
+    visual, tactile, force = torch.randn(2, 5), torch.randn(2, 6), torch.randn(2, 3)
+    query = _linear(force, fusion.force_proj)
+    tokens = [_linear(visual, fusion.visual_proj), _linear(tactile, fusion.tactile_proj)]
+    q = _linear(query, fusion.q)
+    k = [_linear(t, fusion.k) for t in tokens]
+    v = [_linear(t, fusion.v) for t in tokens]
+    heads, alphas = [], []
+    for h in (slice(0, 2), slice(2, 4)):
+        score = [(q[:, h] * kk[:, h]).sum(-1) / math.sqrt(2) for kk in k]
+        a_pc, a_tac = _softmax2(*score)
+        alphas.append(torch.stack([a_pc, a_tac], -1))
+        heads.append(a_pc[:, None] * v[0][:, h] + a_tac[:, None] * v[1][:, h])
+    attended = _linear(torch.cat(heads, -1), fusion.out)
+
+    def layer_norm(x, norm):
+        mean, var = x.mean(-1, keepdim=True), x.var(-1, unbiased=False, keepdim=True)
+        return (x - mean) / torch.sqrt(var + norm.eps) * norm.weight + norm.bias
+
+    x = layer_norm(query + attended, fusion.norm1)
+    ff = _linear(torch.relu(_linear(x, fusion.ff[0])), fusion.ff[3])
+    expected = layer_norm(x + ff, fusion.norm2)
+    fused, info = fusion(visual, tactile, force)
+    torch.testing.assert_close(fused, expected)
+    torch.testing.assert_close(info["attention"], torch.stack(alphas, 1).mean(1))
+
+
+def test_foar_gate_follows_its_own_classifier_on_contact_and_no_contact_inputs():
+    gate = ContactGatingFusion(8, 120 * 3, FOAR_TINY.contact_gating)
+    visual, tactile = torch.randn(2, 8), torch.randn(2, 8)
+    taxels, net = torch.randn(2, 120, 3), torch.randn(2, 3)
+    for bias, expected in ((40.0, tactile), (-40.0, gate.no_contact.detach().expand(2, 8))):
+        with torch.no_grad():
+            gate.head.bias.fill_(bias)  # the classifier saturates: p = 1 (contact) or p = 0 (no contact)
+        fused, info = gate(visual, tactile, taxels, net)
+        torch.testing.assert_close(fused[:, :8], visual)
+        torch.testing.assert_close(fused[:, 8:], expected)
+        assert bool((info["contact_probability"] > 0.5).all()) == (bias > 0)
+
+
+def test_foar_classifier_learns_contact_from_its_inputs_and_its_bce_trains_no_shared_encoder():
+    torch.manual_seed(0)
+    model = AdapTacPolicy(FOAR_TINY)
+    batch = make_batch(FOAR_TINY, n=4, seed=3)  # samples 0 and 2 in contact (12 N scale), 1 and 3 not
+    labels = model.contact_labels(batch)
+    assert labels.tolist() == [True, False, True, False]
+    visual, tactile = model.encode(batch)
+    _, info = model._fuse(visual, tactile, None, batch)
+    ContactGatingFusion.loss(info["contact_logit"], labels).backward()
+    shared = list(model.vision.parameters()) + list(model.tactile.parameters())
+    assert all(p.grad is None or not p.grad.any() for p in shared)  # FoAR's classifier has its own inputs
+    assert any(p.grad is not None and p.grad.any() for p in model.fusion.taxel_branch.parameters())
+    opt = torch.optim.Adam(model.fusion.parameters(), lr=1e-2)
+    for _ in range(60):
+        opt.zero_grad()
+        logit = model.fusion.contact_logit(batch["tactile"][..., 9:12], model._scaled(batch["obs_net_force"]))
+        ContactGatingFusion.loss(logit, labels).backward()
+        opt.step()
+    p = torch.sigmoid(logit.detach())
+    assert bool((p[labels] > 0.9).all() and (p[~labels] < 0.1).all()), p
+
+
+def test_foar_contact_labels_use_the_task_threshold_and_skip_padded_frames():
+    model = AdapTacPolicy(FOAR_TINY)
+    h = FOAR_TINY.force_head.future_horizon
     batch = {
-        "obs_net_force": torch.tensor([[0.0, 0.0, 9.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]),
-        "future_net_force": torch.zeros(3, h, 3),
+        "obs_net_force": torch.tensor([[0.0, 0.0, 9.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]),
+        "future_net_force": torch.zeros(4, h, 3),
+        "future_net_force_is_pad": torch.zeros(4, h, dtype=torch.bool),
     }
     batch["future_net_force"][1, -1] = torch.tensor([6.0, 6.0, 0.0])  # |F| = 8.5 N > 8 N
-    assert model.contact_labels(batch).tolist() == [True, True, False]
+    batch["future_net_force"][3, -1] = torch.tensor([6.0, 6.0, 0.0])
+    batch["future_net_force_is_pad"][3, -1] = True  # ... but past the episode end / without a valid reading
+    assert model.contact_labels(batch).tolist() == [True, True, False, False]
+    lower = AdapTacPolicy(dataclasses.replace(FOAR_TINY, contact_gating=dataclasses.replace(
+        FOAR_TINY.contact_gating, force_threshold_newton=0.5)))
+    assert lower.contact_labels(batch).tolist() == [True, True, True, True]
+    unset = AdapTacPolicy(policy_config("foar", size="tiny"))
+    with pytest.raises(ValueError, match="force_threshold_newton"):
+        unset.compute_loss(make_batch(FOAR_TINY))
 
 
 # ------------------------------------------------------------------------------------- diffusion heads
@@ -329,6 +460,23 @@ class CountingDenoiser(torch.nn.Module):
         return self.inner.denoise(sample, context)
 
 
+class OffsetDenoiser(torch.nn.Module):
+    """A denoiser whose output is shifted by a constant (prepared-sampling interface included)."""
+
+    def __init__(self, inner, offset: float):
+        super().__init__()
+        self.inner, self.offset = inner, offset
+
+    def prepare(self, cond, timesteps):
+        return self.inner.prepare(cond, timesteps)
+
+    def denoise(self, sample, context):
+        return self.inner.denoise(sample, context) + self.offset
+
+    def forward(self, sample, timestep, cond):
+        return self.inner(sample, timestep, cond) + self.offset
+
+
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])
 def test_ddim_sampling_runs_twenty_steps_and_loss_returns_clean_estimate(prediction):
     torch.manual_seed(0)
@@ -340,7 +488,14 @@ def test_ddim_sampling_runs_twenty_steps_and_loss_returns_clean_estimate(predict
     sample = head.sample(torch.randn(2, 12))
     assert sample.shape == (2, TINY.action_head.horizon, 25) and counting.calls == 20
     assert counting.timesteps == sorted(counting.timesteps, reverse=True) and len(set(counting.timesteps)) == 20
-    assert sample.abs().max() <= 1.0 + 1e-6 or prediction == "sample"
+    assert sample.abs().max() <= 1.0 + 1e-6  # clip_sample: the final DDIM step returns the clipped x0
+    # A denoiser whose every estimate is far out of range: clipped sampling still ends inside [-1, 1] ...
+    far = DiffusionHead(OffsetDenoiser(counting.inner, 50.0), TINY.action_head.horizon, 25, diffusion)
+    assert far.sample(torch.randn(2, 12)).abs().max() <= 1.0 + 1e-6
+    # ... and without clipping it does not (the check above is not vacuous).
+    unclipped = dataclasses.replace(diffusion, clip_sample=False)
+    far = DiffusionHead(OffsetDenoiser(counting.inner, 50.0), TINY.action_head.horizon, 25, unclipped)
+    assert far.sample(torch.randn(2, 12)).abs().max() > 2.0
     target = torch.rand(2, TINY.action_head.horizon, 25) * 2 - 1
     head.denoiser = counting.inner
     loss, x0 = head.loss(target, torch.randn(2, 12))
@@ -398,7 +553,7 @@ def test_visual_encoder_output_and_token_trimming_is_exact():
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_every_variant_builds_runs_and_its_loss_decreases_on_a_fixed_batch(variant):
     torch.manual_seed(0)
-    cfg = policy_config(variant, size="tiny")
+    cfg = tiny_variant(variant)
     model = AdapTacPolicy(cfg)
     batch = make_batch(cfg, n=4, seed=1)
     opt = torch.optim.AdamW(model.optimizer_param_groups(), lr=2e-3)
@@ -460,6 +615,103 @@ def test_guide_force_uses_the_prediction_only_where_the_variant_says_so():
         assert ((a - b).abs().max() > 1e-4) == uses_prediction, variant
 
 
+class GuideRecorder:
+    """Wraps a fusion's forward and keeps the guide force it is given."""
+
+    def __init__(self, fusion):
+        self.forward, self.guides = fusion.forward, []
+        fusion.forward = self
+
+    def __call__(self, visual, tactile, guide):
+        self.guides.append(guide.detach().clone())
+        return self.forward(visual, tactile, guide)
+
+
+def test_the_guide_force_is_the_same_in_training_and_in_inference():
+    """One guide path: training feeds the fusion the force head's clipped DDIM sample, as inference does (not the
+    loss's unclipped one-step x0 estimate)."""
+    torch.manual_seed(0)
+    model = AdapTacPolicy(TINY)
+    batch = make_batch(TINY, n=3)
+    cond = torch.cat(model.encode(batch), dim=-1)[:, None].detach()
+    train_guide = model.force_guide(cond, torch.Generator().manual_seed(5))
+    assert model.force_head.training  # the sampling ran in eval mode and restored the mode
+    model.eval()
+    torch.testing.assert_close(model.force_guide(cond, torch.Generator().manual_seed(5)), train_guide)
+    # Every estimate of the force head far out of range (contact beyond the scale): both paths clip to the
+    # sampler's range, so training and inference feed the fusion exactly the same guide.
+    with torch.no_grad():
+        model.force_head.denoiser.head.bias.add_(5.0)
+    recorder = GuideRecorder(model.fusion)
+    model.train()
+    model.compute_loss(batch)
+    model.eval()
+    model.predict_action(batch)
+    trained, served = recorder.guides
+    torch.testing.assert_close(trained, served)
+    torch.testing.assert_close(trained[:, 3:], torch.ones_like(trained[:, 3:]))  # clipped at +1
+    torch.testing.assert_close(trained[:, :3], batch["obs_net_force"] / TINY.net_force_scale_newton)
+
+
+class CapturedOutput:
+    """Forward hook keeping a module's output with its gradient (what the loss does with each frame)."""
+
+    def __init__(self, module):
+        self.outputs = []
+        module.register_forward_hook(self)
+
+    def __call__(self, module, inputs, output):
+        output.retain_grad()
+        self.outputs.append(output)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_padding_flags_change_the_loss_exactly_where_frames_are_padded(prediction):
+    torch.manual_seed(0)
+    diffusion = dataclasses.replace(TINY.action_head.diffusion, prediction_type=prediction)
+    head = DiffusionHead(ConditionalUnet1D(25, 12, TINY.action_head), TINY.action_head.horizon, 25, diffusion)
+    captured = CapturedOutput(head.denoiser)
+    h = TINY.action_head.horizon
+    target, cond = torch.rand(2, h, 25) * 2 - 1, torch.randn(2, 12)
+    is_pad = torch.zeros(2, h, dtype=torch.bool)
+    is_pad[0, 5:] = True
+    is_pad[1, 7:] = True
+    loss, _ = head.loss(target, cond, torch.Generator().manual_seed(3), is_pad=is_pad)
+    loss.backward()
+    out = captured.outputs[-1]
+    # By hand: the squared error of the denoiser's output, averaged over the real frames only.
+    g = torch.Generator().manual_seed(3)
+    noise = torch.randn(target.shape, generator=g)
+    reference = target if prediction == "sample" else noise
+    torch.testing.assert_close(loss, ((out - reference) ** 2)[~is_pad].mean())
+    assert not out.grad[is_pad].any()  # a padded frame contributes nothing ...
+    assert bool((out.grad[~is_pad].abs().sum(-1) > 0).all())  # ... every real frame does
+    unmasked, _ = head.loss(target, cond, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(unmasked, ((captured.outputs[-1] - reference) ** 2).mean())
+    assert not torch.allclose(unmasked, loss)
+    nothing_real, _ = head.loss(target, cond, torch.Generator().manual_seed(3), is_pad=torch.ones_like(is_pad))
+    assert nothing_real == 0.0  # zero, not NaN
+    with pytest.raises(ValueError, match="padding flags"):
+        head.loss(target, cond, is_pad=is_pad[:, :3])
+
+
+def test_the_policy_losses_skip_padded_action_frames_and_padded_future_forces():
+    torch.manual_seed(0)
+    model = AdapTacPolicy(TINY)
+    actions, forces = CapturedOutput(model.action_head.denoiser), CapturedOutput(model.force_head.denoiser)
+    batch = make_batch(TINY, n=3)
+    h_a, h_f = TINY.action_head.horizon, TINY.force_head.future_horizon
+    batch["action_is_pad"] = torch.zeros(3, h_a, dtype=torch.bool)
+    batch["action_is_pad"][0, -3:] = True
+    batch["future_net_force_is_pad"] = torch.zeros(3, h_f, dtype=torch.bool)
+    batch["future_net_force_is_pad"][1, -1] = True  # e.g. an invalid reading, stored as 0 N
+    loss, _ = model.compute_loss(batch)
+    loss.backward()
+    for captured, pad in ((actions, batch["action_is_pad"]), (forces, batch["future_net_force_is_pad"])):
+        (out,) = captured.outputs  # the loss's one denoiser call (the guide's sampling runs without gradient)
+        assert not out.grad[pad].any() and bool((out.grad[~pad].abs().sum(-1) > 0).all())
+
+
 def test_collate_checks_keys():
     g = torch.Generator().manual_seed(0)
     samples = [make_sample(TINY, g), make_sample(TINY, g)]
@@ -474,7 +726,7 @@ def test_collate_checks_keys():
 
 
 # -------------------------------------------------------------------------------------------------- EMA
-def test_ema_schedule_and_batchnorm_handling():
+def test_ema_schedule_and_batchnorm_statistics_are_averaged_with_the_weights():
     cfg = EMAConfig()
     assert ema_decay(0, cfg) == 0.0 and ema_decay(1, cfg) == 0.0
     assert ema_decay(2, cfg) == pytest.approx(1 - 2**-0.75)
@@ -482,17 +734,27 @@ def test_ema_schedule_and_batchnorm_handling():
     model = torch.nn.Sequential(torch.nn.Linear(3, 3), torch.nn.BatchNorm1d(3))
     ema = EMA(model, cfg)
     start = model[0].weight.detach().clone()
+    history = []
     for _ in range(3):
         with torch.no_grad():
             model[0].weight.add_(1.0)
             model[1].weight.add_(1.0)
-        model(torch.randn(8, 3))  # moves the BN running statistics
+        model(torch.randn(8, 3) * (1 + len(history)))  # moves the BN running statistics
         ema.update(model)
+        history.append({n: getattr(ema.module[1], n).detach().clone() for n in ("weight", "running_mean",
+                                                                               "running_var")})
     # Linear weight: copy at the first two updates, then averaged (lags behind the model).
     lagged = ema.module[0].weight
     assert bool((lagged < model[0].weight).all()) and bool((lagged > start + 2.0 - 1e-6).all())
-    torch.testing.assert_close(ema.module[1].weight, model[1].weight)  # BN affine copied
-    torch.testing.assert_close(ema.module[1].running_mean, model[1].running_mean)  # buffers follow
+    # BatchNorm: the affine parameters AND the running statistics are averaged with the same decay, so the served
+    # statistics belong to the averaged weights' history, not to the live weights.
+    decay = ema_decay(2, cfg)
+    for name in ("weight", "running_mean", "running_var"):
+        live, averaged = getattr(model[1], name), getattr(ema.module[1], name)
+        previous = history[1][name]  # the EMA value after the second update (a copy of the live one then)
+        torch.testing.assert_close(averaged, decay * previous + (1 - decay) * live)
+        assert not torch.allclose(averaged, live)
+    assert int(ema.module[1].num_batches_tracked) == int(model[1].num_batches_tracked) == 3  # integers copied
     assert ema.step == 3
 
 
@@ -504,7 +766,7 @@ def test_full_size_ours_trains_and_predicts_on_a_small_batch():
     batch = make_batch(cfg, n=2)
     loss, metrics = model.compute_loss(batch)
     loss.backward()
-    assert torch.isfinite(loss) and model.fusion.force_proj.in_features == 3 * (1 + cfg.force_head.future_horizon)
+    assert torch.isfinite(loss) and model.fusion.force_proj[0].in_features == 3 * (1 + cfg.force_head.future_horizon)
     model.eval()
     action, info = model.predict_action(batch)
     assert action.shape == (2, 20, 25) and info["attention"].shape == (2, 2)
@@ -522,8 +784,17 @@ def test_latency_benchmark_quick_run(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "policy_latency", bench)  # dataclasses look their module up there
     spec.loader.exec_module(bench)
     out = tmp_path / "latency.json"
-    report = bench.main(["--quick", "--voxels", "3000", "--repeats", "1", "--json", str(out)])
-    assert report["voxels"] == 3000 and out.is_file()
-    assert {"sparse encoder (ResNet14)", "predict_action (full step)"} <= set(report["timings_ms"])
-    coords, _ = bench.synthetic_cloud(5000)
-    assert len(coords) == 5000 and len(torch.unique(coords, dim=0)) == 5000
+    report = bench.main(["--quick", "--voxels", "3000", "--repeats", "2", "--json", str(out)])
+    assert report["voxels"] == 3000 and json.loads(out.read_text())["timings_ms"] == report["timings_ms"]
+    coords, feats = bench.synthetic_cloud(3000)
+    assert len(coords) == 3000 and len(torch.unique(coords, dim=0)) == 3000
+    # The figures describe the model it says it measured: its parameter count and the tokens of this cloud.
+    torch.manual_seed(0)
+    model = AdapTacPolicy(TINY).eval()
+    assert report["parameters_M"] == pytest.approx(sum(p.numel() for p in model.parameters()) / 1e6)
+    with torch.no_grad():
+        tokens = model.vision.backbone(SparseTensor.from_coords(
+            torch.cat([torch.zeros(len(coords), 1, dtype=torch.int32), coords.int()], 1), feats, batch_size=1))
+    assert report["stride32_tokens"] == len(tokens)
+    for name, timing in report["timings_ms"].items():
+        assert 0 < timing["min_ms"] <= timing["median_ms"] <= timing["p90_ms"] < math.inf, name

@@ -21,7 +21,7 @@ from adaptac_collect.config_io import ConfigError
 from policy.config import VARIANTS
 from policy.data import collate
 from policy.data.normalize import ActionNormalizer
-from policy.data_config import DataConfig
+from policy.data_config import DataConfig, NormalizationConfig
 from policy.training import Trainer, TrainingDiverged, build_policy_config, load_train_config
 from policy.training.batches import model_batch, split_batch
 from policy.training.checkpoint import LAST_NAME, load_checkpoint
@@ -43,8 +43,9 @@ class InMemorySamples(Dataset):
         self.n, self.h_a, self.h_f, self.augment, self.voxels = n, action_horizon, force_horizon, augment, voxels
         self.nan_samples = set(nan_samples)
         model = LeapHandModel("right")
-        self.normalizer = ActionNormalizer.from_config(DataConfig().with_workspace("sim"), model.lower, model.upper)
-        self.stats = {"samples": n, "episodes": 0}
+        fixed_bounds = DataConfig(normalization=NormalizationConfig("workspace")).with_workspace("sim")
+        self.normalizer = ActionNormalizer.from_config(fixed_bounds, model.lower, model.upper)
+        self.stats = {"samples": n, "episodes": 0, "net_force_max_newton": 8.0}
         self.hand_side = "right"
 
     def __len__(self):
@@ -79,6 +80,7 @@ def tiny_config(tmp: Path, **overrides):
         "data.episodes": "[unused.mcap]", "data.num_workers": 0, "model.size": "tiny", "steps": 6,
         "batch_size": 4, "schedule.warmup_steps": 2, "checkpoint_every": 3, "log_every": 1, "plot_every": 3,
         "output_dir": str(tmp), "device": "cpu", "seed": 7,
+        "model.tactile_pretrained": "null",  # no episodes to pretrain on: the in-memory samples are all there is
     }
     values.update({k: v for k, v in overrides.items()})
     return load_train_config(CONFIGS / "tiny_cpu.yaml", [f"{k}={v}" for k, v in values.items()] +
@@ -273,6 +275,63 @@ def test_every_paper_row_has_a_config_that_builds_its_model():
     paper = load_train_config(CONFIGS / "ours.yaml")
     assert paper.optimizer.betas == (0.95, 0.999) and paper.optimizer.weight_decay == 1e-6
     assert paper.grad_clip_value == 5.0 and paper.model.size == "full"
+
+
+def test_the_paper_configs_default_to_the_papers_fusion_pretraining_and_data_derived_force_scale():
+    """What each shipped config builds (not the YAML retyped): the fusion variant, the tactile pretraining step,
+    the force scale left to the data, and the recipe's EMA choice."""
+    for path in sorted(CONFIGS.glob("*.yaml")):
+        config = load_train_config(path)
+        cfg = build_policy_config(config)
+        assert config.model.net_force_scale_newton is None, path.name
+        if cfg.uses_tactile:
+            assert config.model.tactile_pretrained == "auto", path.name
+        if cfg.fusion == "force_attention":
+            expected = "released" if path.name == "ours_released_fusion.yaml" else "paper"
+            assert cfg.fusion_attention.variant == expected, path.name
+        if path.name != "tiny_cpu.yaml":
+            assert not config.ema_enabled, path.name  # RISE / AdapTac: no EMA
+    released = build_policy_config(load_train_config(CONFIGS / "ours_released_fusion.yaml"))
+    assert released.fusion_attention.heads == 8
+
+
+class ForceStats(InMemorySamples):
+    def __init__(self, largest_newton: float, threshold_newton: float = float("nan")):
+        super().__init__()
+        self.stats = {"samples": self.n, "episodes": 0, "net_force_max_newton": largest_newton,
+                      "contact_threshold_newton": threshold_newton}
+
+
+def test_the_force_scale_and_foars_threshold_come_from_the_data(tmp_path):
+    trainer = Trainer(tiny_config(tmp_path / "auto", steps=1), dataset=ForceStats(30.0), quiet=True)
+    assert trainer.policy.cfg.net_force_scale_newton == pytest.approx(33.0)  # 30 N x 1.1 inside +-1
+    assert trainer.data_config.net_force_scale_newton == pytest.approx(33.0)
+    trainer.run()
+    saved = load_checkpoint(tmp_path / "auto" / "checkpoints" / LAST_NAME)["policy_config"]
+    assert saved["net_force_scale_newton"] == pytest.approx(33.0)
+    with pytest.warns(UserWarning, match="saturate"):
+        Trainer(tiny_config(tmp_path / "fixed", steps=1, **{"model.net_force_scale_newton": 5.0}),
+                dataset=ForceStats(30.0), quiet=True)
+    foar = Trainer(tiny_config(tmp_path / "foar", steps=1, **{"model.variant": "foar"}),
+                   dataset=ForceStats(30.0, threshold_newton=6.5), quiet=True)
+    assert foar.policy.cfg.contact_gating.force_threshold_newton == 6.5
+    with pytest.raises(ValueError, match="no force spread"):
+        Trainer(tiny_config(tmp_path / "none", steps=1, **{"model.variant": "foar"}), dataset=ForceStats(0.0),
+                quiet=True)
+
+
+def test_a_random_near_frozen_tactile_encoder_is_a_loud_warning(tmp_path):
+    with pytest.warns(UserWarning, match="stays nearly random"):
+        Trainer(tiny_config(tmp_path / "a", steps=1, **{"optimizer.tactile_lr": 1e-5}), dataset=InMemorySamples(),
+                quiet=True)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same encoder at the policy's rate, or a vision-only row: no warning
+        Trainer(tiny_config(tmp_path / "b", steps=1, **{"optimizer.tactile_lr": 1e-3}), dataset=InMemorySamples(),
+                quiet=True)
+        Trainer(tiny_config(tmp_path / "c", steps=1, **{"optimizer.tactile_lr": 1e-5, "model.variant": "rise"}),
+                dataset=InMemorySamples(), quiet=True)
 
 
 def test_config_errors_name_the_problem():

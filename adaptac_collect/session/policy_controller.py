@@ -9,7 +9,13 @@ Planning is asynchronous to the tick, as in real-time action chunking: every ``r
 observation goes to a planner thread while the controller keeps executing the chunks it has; a finished plan covers
 the ticks from the one its observation was taken at, so it is used from the tick it is ready, aligned by that
 observation's tick (the actions it planned for ticks already past are skipped). Overlapping chunks are blended per
-tick (``action_chunks.TemporalEnsembler``). A plan that needed more than ``replan_every`` ticks is late; late plans,
+tick (``action_chunks.TemporalEnsembler``), within the buffer a decision names (``info["ensemble_buffer"]``: FoAR
+keeps a free-motion and a contact buffer; the newest decision's buffer drives the rig).
+
+Safety on every tick, before the command leaves: the TCP position is clamped into the rig's workspace box
+(``PolicyControllerConfig.workspace_*``, from the rig's config in ``run-policy``) and the orientation moves at most
+``max_rotation_step_rad`` from the previous command (RISE's eval interpolates rotations in pi/16 steps); the arm
+driver applies its own limits on top. A plan that needed more than ``replan_every`` ticks is late; late plans,
 ticks with no action, plan times and the tick periods go into the episode's end record. In lockstep (sim time waits
 for the plan) planning runs in the tick itself, so a rollout is deterministic on any machine.
 
@@ -19,6 +25,7 @@ This module knows nothing of the policy's code (``adaptac_collect`` imports no p
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -28,6 +35,7 @@ import numpy as np
 from adaptac_collect.contract import schema
 from adaptac_collect.session.action_chunks import ENSEMBLE_MODES, TemporalEnsembler, action_targets
 from adaptac_collect.session.controllers import Command, Controller
+from adaptac_collect.devices.safety import WorkspaceBox, quaternion_angle, slerp
 from adaptac_collect.devices.base import (
     Arm,
     ArmState,
@@ -42,6 +50,7 @@ from adaptac_collect.devices.base import (
 from adaptac_collect.devices.rig import RigDevices
 
 NS_PER_S = 1_000_000_000
+DEFAULT_BUFFER = "default"  # the ensemble buffer of a decision that names none
 ATTENTION_LABELS = ("visual", "tactile")  # order of AdapTacPolicy's attention weights
 
 
@@ -201,10 +210,27 @@ class PolicyControllerConfig:
     max_observation_age_s: float = 0.25
     asynchronous: bool = True  # plan in a thread while the tick goes on (False: plan inside the tick)
     source: str = "policy"  # written into /action
+    # Base-frame box (m) the commanded TCP position is clamped into: the rig's workspace (None: no clamp here).
+    workspace_lower_m: tuple[float, float, float] | None = None
+    workspace_upper_m: tuple[float, float, float] | None = None
+    # Largest orientation change per tick between consecutive commands (RISE: pi/16); None: unlimited.
+    max_rotation_step_rad: float | None = math.pi / 16
 
     def __post_init__(self):
         if self.rate_hz <= 0 or self.max_observation_age_s <= 0:
             raise ValueError("rate_hz and max_observation_age_s must be positive")
+        if (self.workspace_lower_m is None) != (self.workspace_upper_m is None):
+            raise ValueError("set both workspace_lower_m and workspace_upper_m, or neither")
+        if self.workspace_lower_m is not None:
+            WorkspaceBox(tuple(self.workspace_lower_m), tuple(self.workspace_upper_m))  # validates the box
+        if self.max_rotation_step_rad is not None and not self.max_rotation_step_rad > 0:
+            raise ValueError(f"max_rotation_step_rad must be positive or None, got {self.max_rotation_step_rad}")
+
+    @property
+    def workspace(self) -> WorkspaceBox | None:
+        if self.workspace_lower_m is None:
+            return None
+        return WorkspaceBox(tuple(self.workspace_lower_m), tuple(self.workspace_upper_m))
         if self.replan_every < 1:
             raise ValueError(f"replan_every must be at least 1, got {self.replan_every}")
         if self.ensemble not in ENSEMBLE_MODES:
@@ -219,6 +245,8 @@ class PolicyControllerStats:
     stale_ticks: int = 0  # re-plans put off for an old observation
     starved_ticks: int = 0  # ticks after the first plan with no chunk covering them (plans came too late)
     late_plans: int = 0  # plans ready more than replan_every ticks after their observation
+    clamped_ticks: int = 0  # commands whose TCP position the workspace box moved
+    rotation_limited_ticks: int = 0  # commands whose orientation step the rotation limit shortened
     decision_seconds: list[float] = field(default_factory=list)  # wall time per plan
     plan_delay_ticks: list[int] = field(default_factory=list)  # ticks from a plan's observation to its use
     tick_times_ns: list[int] = field(default_factory=list)  # monotonic wall time of each tick
@@ -298,11 +326,21 @@ class PolicyController(Controller):
         self.camera_name = camera_name
         self.config = config
         self._now = clock or process_clock.now_ns
-        self.ensembler = TemporalEnsembler(config.ensemble, config.ensemble_k)
+        self._ensemblers: dict[str, TemporalEnsembler] = {}
+        self._buffer = DEFAULT_BUFFER
+        self._workspace = config.workspace
+        self._last_quat: np.ndarray | None = None
         self._planner: _PlannerThread | None = None
         self._tick = 0
         self._last_plan_tick: int | None = None
         self.stats = PolicyControllerStats()
+
+    @property
+    def ensembler(self) -> TemporalEnsembler:
+        """The ensemble of the buffer the newest decision named (one for every policy but FoAR)."""
+        if self._buffer not in self._ensemblers:
+            self._ensemblers[self._buffer] = TemporalEnsembler(self.config.ensemble, self.config.ensemble_k)
+        return self._ensemblers[self._buffer]
 
     @property
     def rate_hz(self) -> float:
@@ -310,7 +348,9 @@ class PolicyController(Controller):
 
     def reset(self) -> None:
         self.policy.reset()
-        self.ensembler.reset()
+        self._ensemblers.clear()
+        self._buffer = DEFAULT_BUFFER
+        self._last_quat = None
         self._tick = 0
         self._last_plan_tick = None
         self.stats = PolicyControllerStats()
@@ -355,6 +395,7 @@ class PolicyController(Controller):
         actions = np.asarray(decision.actions, dtype=np.float64)
         if actions.ndim != 2 or len(actions) == 0:
             raise ValueError(f"the policy returned an empty or malformed action chunk {actions.shape}")
+        self._buffer = str(decision.info.get("ensemble_buffer", DEFAULT_BUFFER))
         self.ensembler.add(plan_tick, actions)
         self.stats.decisions += 1
         self.stats.decision_seconds.append(seconds)
@@ -400,9 +441,34 @@ class PolicyController(Controller):
                 self.stats.waiting_ticks += 1
             return Command(None, None, source=self.config.source, extra_messages=extra) if extra else None
         tcp, hand_q = action_targets(self.ensembler.action(tick))
-        self.ensembler.prune(tick)
+        for ensembler in self._ensemblers.values():
+            ensembler.prune(tick)
+        tcp = self._safe(tcp)
         self.stats.actions_sent += 1
         return Command(tcp_target=tcp, hand_q=hand_q, source=self.config.source, extra_messages=extra)
+
+    def _safe(self, tcp: np.ndarray) -> np.ndarray:
+        """The workspace clamp and the per-tick rotation limit (from the previous command, or the measured TCP)."""
+        if self._workspace is not None:
+            clamped = self._workspace.clamp_pose(tcp)
+            if not np.array_equal(clamped[:3], tcp[:3]):
+                self.stats.clamped_ticks += 1
+            tcp = clamped
+        limit = self.config.max_rotation_step_rad
+        if limit is not None:
+            previous = self._last_quat
+            if previous is None:
+                arm = self.latest.get("arm")
+                previous = None if arm is None else np.asarray(arm.tcp_pose[3:], dtype=np.float64)
+            if previous is not None and np.all(np.isfinite(previous)) and np.linalg.norm(previous) > 0:
+                previous = previous / np.linalg.norm(previous)
+                angle = quaternion_angle(previous, tcp[3:])
+                if angle > limit:
+                    tcp = tcp.copy()
+                    tcp[3:] = slerp(previous, tcp[3:], limit / angle)
+                    self.stats.rotation_limited_ticks += 1
+        self._last_quat = np.asarray(tcp[3:], dtype=np.float64).copy()
+        return tcp
 
     def end_record(self) -> dict[str, str]:
         """What the episode's end record keeps of this rollout's timing."""
@@ -414,6 +480,8 @@ class PolicyController(Controller):
             "policy_late_plans": str(s.late_plans),
             "policy_starved_ticks": str(s.starved_ticks),
             "policy_actions_sent": str(s.actions_sent),
+            "policy_clamped_ticks": str(s.clamped_ticks),
+            "policy_rotation_limited_ticks": str(s.rotation_limited_ticks),
             "policy_planning": "asynchronous" if self.config.asynchronous else "in the tick",
         }
         if len(seconds):

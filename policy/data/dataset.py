@@ -52,6 +52,7 @@ from policy.data import augment as aug
 from policy.data.cache import ArrayFile, CacheFileError, cache_path, episode_key, write_arrays
 from policy.data.cloud import cloud_features, voxelize
 from policy.data.extract import CACHE_ARRAYS, EpisodeDataError, decode_cloud_xyz, extract_episode, hand_model
+from policy.data.forces import contact_threshold_from_data
 from policy.data.normalize import ActionNormalizer
 from policy.data.poses import transform_actions
 from policy.data.tactile_features import tactile_features
@@ -83,15 +84,16 @@ class BuildReport:
     seconds: float = 0.0
 
 
-def resolve_episodes(source, label: str = "success") -> list[tuple[Path, tuple | None]]:
-    """Paths, (path, trim) pairs, or a dataset root (through the curation index) -> [(path, trim or None)]."""
+def resolve_episodes(source, label: str | None = "success") -> list[tuple[Path, tuple | None]]:
+    """Paths, (path, trim) pairs, or a dataset root (through the curation index) -> [(path, trim or None)]. ``label``
+    picks a dataset's episodes: "success" (training), "failure", or None (all but discarded: tactile pretraining)."""
     if isinstance(source, (str, os.PathLike)) and Path(source).is_dir():
         from adaptac_collect.contract.curation import curated_episodes
 
         episodes = curated_episodes(Path(source), label=label)
         if not episodes:
             raise DatasetError(
-                f"the curation index of {source} lists no '{label}' episodes that are not discarded; "
+                f"the curation index of {source} lists no {label or 'usable'!r} episodes that are not discarded; "
                 "label episodes in the viewer first"
             )
         return [(Path(p), tuple(t) if t is not None else None) for p, t in episodes]
@@ -292,6 +294,8 @@ class PolicyDataset(Dataset):
             "action_max": actions.max(0).tolist(),
             "net_force_max_newton": float(magnitudes.max()) if len(magnitudes) else 0.0,
             "net_force_mean_newton": float(magnitudes.mean()) if len(magnitudes) else 0.0,
+            # FoAR's per-task contact threshold, from this data (NaN: no force spread, i.e. no contact anywhere).
+            "contact_threshold_newton": contact_threshold_from_data(magnitudes),
             "config_hash": self.config.cache_hash(),
         }
 

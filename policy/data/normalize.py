@@ -1,14 +1,15 @@
 """Action normalisation: per-dimension affine map of the 25-D camera-frame action to [-1, 1], and back.
 
-Layout (``ACTION_SLICES``): tcp xyz (3) | tcp rot6d (6, first two columns of R) | 16 LEAP joints. AdapTac maps xyz
-with fixed bounds (the workspace crop + 5 cm), joints with the joint limits, and leaves rot6d raw (already in
-[-1, 1]); see ``NormalizationConfig`` for the dataset-statistics alternative. The normaliser is plain data:
+Layout (``ACTION_SLICES``): tcp xyz (3) | tcp rot6d (6, first two columns of R) | 16 LEAP joints. xyz bounds come
+from the data (``NormalizationConfig``: min/max + margin) or AdapTac's fixed bounds (the workspace crop + 5 cm, with
+a warning where the data leave them), joints from the joint limits, rot6d raw (already in [-1, 1]). The normaliser is plain data:
 ``state_dict()`` goes into checkpoints, ``save``/``load`` into JSON next to the cache.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,8 +58,24 @@ class ActionNormalizer:
             raise ValueError("dataset-statistics normalisation needs action_min/action_max (build the dataset first)")
         if norm.translation_bounds == "workspace":
             low[XYZ], high[XYZ] = config.translation_bounds_m
+            if action_min is not None and action_max is not None:
+                data_low, data_high = np.asarray(action_min)[XYZ], np.asarray(action_max)[XYZ]
+                if (data_low < low[XYZ]).any() or (data_high > high[XYZ]).any():
+                    warnings.warn(
+                        f"the dataset's TCP positions span {np.round(data_low, 3).tolist()} .. "
+                        f"{np.round(data_high, 3).tolist()} m (camera frame), beyond the fixed normalisation bounds "
+                        f"{np.round(low[XYZ], 3).tolist()} .. {np.round(high[XYZ], 3).tolist()} m: those targets "
+                        "normalise beyond +-1, which the clipped sampler cannot output; use "
+                        "normalization.translation_bounds: dataset or widen the workspace",
+                        stacklevel=2,
+                    )
         else:
-            low[XYZ], high[XYZ] = np.asarray(action_min)[XYZ], np.asarray(action_max)[XYZ]
+            margin = norm.translation_margin_m
+            if config.augmentation.enabled:
+                aug = config.augmentation
+                margin += float(np.abs(np.concatenate([aug.translation_min_m, aug.translation_max_m])).max())
+            low[XYZ] = np.asarray(action_min)[XYZ] - margin
+            high[XYZ] = np.asarray(action_max)[XYZ] + margin
         if norm.joint_bounds == "limits":
             low[JOINTS], high[JOINTS] = joint_lower, joint_upper
         else:

@@ -11,6 +11,9 @@ tactile            (120, 12) float          canonical taxel features, pads in ``
 obs_net_force      (3,) float, newtons      observed net force in the camera frame
 future_net_force   (H_f, 3) float, newtons  net force of the next H_f frames (training only)
 action             (H_a, 25) float          normalised action chunk (training only)
+action_is_pad      (H_a,) bool, optional    action frames past the episode end (left out of the action loss)
+future_net_force_is_pad (H_f,) bool, opt.   future force frames past the end or without a valid reading (left out
+                                            of the force loss and of FoAR's contact labels)
 contact_label      () bool, optional        FoAR contact label; derived from the forces when absent
 ================== ======================== =====================================================================
 
@@ -34,9 +37,12 @@ OBS_NET_FORCE = "obs_net_force"
 FUTURE_NET_FORCE = "future_net_force"
 ACTION = "action"
 CONTACT_LABEL = "contact_label"
+ACTION_IS_PAD = "action_is_pad"
+FUTURE_NET_FORCE_IS_PAD = "future_net_force_is_pad"
 BATCH_SIZE = "batch_size"
 
-_STACKED_KEYS = (TACTILE, OBS_NET_FORCE, FUTURE_NET_FORCE, ACTION, CONTACT_LABEL)
+BOOL_KEYS = (CONTACT_LABEL, ACTION_IS_PAD, FUTURE_NET_FORCE_IS_PAD)
+_STACKED_KEYS = (TACTILE, OBS_NET_FORCE, FUTURE_NET_FORCE, ACTION, *BOOL_KEYS)
 
 
 def _as_tensor(value: Any, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -65,7 +71,7 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             continue
         if not all(present):
             raise KeyError(f"key {key!r} is present in some samples but not all")
-        dtype = torch.bool if key == CONTACT_LABEL else torch.float32
+        dtype = torch.bool if key in BOOL_KEYS else torch.float32
         batch[key] = torch.stack([_as_tensor(s[key], dtype) for s in samples])
     return batch
 

@@ -284,9 +284,15 @@ class DiffusionHead(nn.Module):
         self.register_buffer("alphas_cumprod", alphas, persistent=False)
 
     def loss(
-        self, target: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        target: torch.Tensor,
+        cond: torch.Tensor,
+        generator: torch.Generator | None = None,
+        is_pad: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Denoising MSE at a random step; also returns the one-step clean-sample estimate x0 (B, T, D)."""
+        """Denoising MSE at a random step over the frames that are not padding (``is_pad`` (B, T), True = a frame
+        past the episode end or without a valid value: it contributes nothing); also returns the one-step clean-sample
+        estimate x0 (B, T, D)."""
         if target.shape[1:] != (self.horizon, self.dim):
             raise ValueError(f"diffusion target must be (B, {self.horizon}, {self.dim}); got {tuple(target.shape)}")
         b = target.shape[0]
@@ -296,12 +302,18 @@ class DiffusionHead(nn.Module):
         noisy = abar.sqrt() * target + (1 - abar).sqrt() * noise
         pred = self.denoiser(noisy, t, cond)
         if self.cfg.prediction_type == "epsilon":
-            loss = F.mse_loss(pred, noise)
+            error = (pred - noise) ** 2
             x0 = (noisy - (1 - abar).sqrt() * pred) / abar.sqrt()
         else:
-            loss = F.mse_loss(pred, target)
+            error = (pred - target) ** 2
             x0 = pred
-        return loss, x0
+        if is_pad is None:
+            return error.mean(), x0
+        if tuple(is_pad.shape) != (b, self.horizon):
+            raise ValueError(f"padding flags must be ({b}, {self.horizon}); got {tuple(is_pad.shape)}")
+        real = (~is_pad.bool()).to(error.dtype)[..., None]
+        # Mean over the real frames' values; a batch without any real frame contributes zero (not NaN).
+        return (error * real).sum() / (real.sum() * self.dim).clamp_min(1.0), x0
 
     @torch.no_grad()
     def sample(

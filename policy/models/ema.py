@@ -1,4 +1,11 @@
-"""Exponential moving average of model weights (Diffusion Policy's schedule) on torch.optim.swa_utils.AveragedModel."""
+"""Exponential moving average of model weights (Diffusion Policy's schedule) on torch.optim.swa_utils.AveragedModel.
+
+BatchNorm: the sparse encoder normalises with BatchNorm (as RISE). Serving averaged weights with the running
+statistics of the live weights mixes two models (Diffusion Policy's note: "EMA destroys performance with
+BatchNorm"). Here the running statistics are averaged with the same decay as the weights (``use_buffers``), so the
+averaged model's statistics follow its own history; integer buffers (``num_batches_tracked``) are copied. The paper
+configs follow RISE / AdapTac's code and train without EMA (``ema_enabled: false``).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +13,6 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.nn.modules.batchnorm import _BatchNorm
 from torch.optim.swa_utils import AveragedModel
 
 
@@ -29,13 +35,12 @@ def ema_decay(step: int, cfg: EMAConfig) -> float:
 
 
 class EMA:
-    """Averaged copy of a model. BatchNorm affine parameters are copied rather than averaged, and buffers (BN running
-    statistics) follow the live model (AveragedModel with use_buffers=False): averaged BN parameters do not match
-    the batch statistics (Diffusion Policy's note)."""
+    """Averaged copy of a model: parameters and floating-point buffers (BatchNorm running statistics) averaged with
+    the same decay; integer buffers copied."""
 
     def __init__(self, model: nn.Module, cfg: EMAConfig = EMAConfig()):
         self.cfg = cfg
-        self.averaged = AveragedModel(model, multi_avg_fn=self._average, use_buffers=False)
+        self.averaged = AveragedModel(model, multi_avg_fn=self._average, use_buffers=True)
         self.averaged.requires_grad_(False)
 
     @property
@@ -48,16 +53,16 @@ class EMA:
         return int(self.averaged.n_averaged)
 
     def _average(self, averaged: list[torch.Tensor], current: list[torch.Tensor], num_averaged: torch.Tensor):
+        # AveragedModel groups tensors by dtype: a group is all floating point or all integer.
+        if not averaged[0].is_floating_point():
+            torch._foreach_copy_(averaged, current)
+            return
         decay = ema_decay(int(num_averaged), self.cfg)
         torch._foreach_lerp_(averaged, current, 1.0 - decay)
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         self.averaged.update_parameters(model)
-        for ema_module, module in zip(self.module.modules(), model.modules()):
-            if isinstance(module, _BatchNorm):
-                for ema_p, p in zip(ema_module.parameters(recurse=False), module.parameters(recurse=False)):
-                    ema_p.copy_(p)
 
     def state_dict(self) -> dict:
         return self.averaged.state_dict()

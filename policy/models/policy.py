@@ -7,7 +7,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from policy.config import FORCE_DIM, PolicyConfig
+from policy.config import FORCE_DIM, NUM_TAXELS, TAXEL_FORCE_CHANNELS, PolicyConfig
 from policy.models import batch as keys
 from policy.models.diffusion import ConditionalUnet1D, DiffusionHead, TransformerDenoiser
 from policy.models.fusion import ConcatFusion, ContactGatingFusion, ForceGuidedAttentionFusion
@@ -22,6 +22,11 @@ class AdapTacPolicy(nn.Module):
     info) with info["attention"] = (B, 2) [visual, tactile] weights (FGAF variants, else None),
     info["predicted_force"] = (B, H, 3) newtons (variants with a force head, else None) and, for FoAR,
     info["contact_probability"] = (B,). Batches follow ``policy.models.batch``.
+
+    The guide force (variants whose query holds predicted forces) comes from one function in training and in use,
+    ``force_guide``: DDIM sampling of the force head in eval mode (no dropout), clipped to the sampler's range, with no
+    gradient. Training does not substitute the one-step x0 estimate of the denoising loss (the released code does):
+    during contact that estimate and the clipped sample differ, and the fusion would learn a query it never sees.
     """
 
     def __init__(self, cfg: PolicyConfig):
@@ -39,7 +44,7 @@ class AdapTacPolicy(nn.Module):
         elif cfg.fusion == "concat":
             self.fusion = ConcatFusion()
         elif cfg.fusion == "contact_gating":
-            self.fusion = ContactGatingFusion(visual_dim, tactile_dim, cfg.contact_gating)
+            self.fusion = ContactGatingFusion(tactile_dim, NUM_TAXELS * FORCE_DIM, cfg.contact_gating)
         else:
             self.fusion = None
         self.force_head: DiffusionHead | None = None
@@ -57,8 +62,7 @@ class AdapTacPolicy(nn.Module):
     def _check(self, batch: Mapping[str, Any], b: int, training: bool) -> None:
         if self.tactile is not None and keys.TACTILE not in batch:
             raise KeyError(f"variant {self.cfg.name!r} needs 'tactile' (B, 120, 12) in the batch")
-        derives_labels = training and self.cfg.fusion == "contact_gating" and keys.CONTACT_LABEL not in batch
-        needs_force = self.cfg.fusion == "force_attention" or self.force_head is not None or derives_labels
+        needs_force = self.cfg.fusion in ("force_attention", "contact_gating") or self.force_head is not None
         if needs_force:
             if keys.OBS_NET_FORCE not in batch:
                 raise KeyError(f"variant {self.cfg.name!r} needs 'obs_net_force' (B, 3) in the batch")
@@ -77,6 +81,11 @@ class AdapTacPolicy(nn.Module):
             self.cfg.fusion == "contact_gating" and keys.CONTACT_LABEL not in batch
         )
         if needs_future:
+            if self.cfg.fusion == "contact_gating" and self.cfg.contact_gating.force_threshold_newton is None:
+                raise ValueError(
+                    "FoAR's contact labels need contact_gating.force_threshold_newton; training through "
+                    "policy.training.Trainer sets it from the data, or set it for the task"
+                )
             h = self.cfg.force_head.future_horizon
             if keys.FUTURE_NET_FORCE not in batch:
                 raise KeyError(f"variant {self.cfg.name!r} needs 'future_net_force' (B, H_f, 3) for training")
@@ -103,27 +112,61 @@ class AdapTacPolicy(nn.Module):
             parts.append(predicted)
         return torch.cat(parts, dim=1).flatten(1)
 
+    def force_guide(self, force_cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The predicted part of the guide force: the force head's DDIM sample (B, H, 3) in the model's scale, computed
+        in eval mode and without gradient, in training exactly as in use."""
+        head = self.force_head
+        was_training = head.training
+        head.eval()
+        try:
+            with torch.no_grad():
+                return head.sample(force_cond, generator)
+        finally:
+            head.train(was_training)
+
     def _fuse(
-        self, visual: torch.Tensor, tactile: torch.Tensor | None, guide: torch.Tensor | None
+        self, visual: torch.Tensor, tactile: torch.Tensor | None, guide: torch.Tensor | None, batch: Mapping[str, Any]
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         if self.fusion is None:
             return visual, {}
         if isinstance(self.fusion, ForceGuidedAttentionFusion):
             return self.fusion(visual, tactile, guide)
+        if isinstance(self.fusion, ContactGatingFusion):
+            taxel_forces = batch[keys.TACTILE][..., TAXEL_FORCE_CHANNELS]
+            return self.fusion(visual, tactile, taxel_forces, self._scaled(batch[keys.OBS_NET_FORCE]))
         return self.fusion(visual, tactile)
 
     def contact_labels(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """FoAR labels: contact if the net-force magnitude exceeds the threshold anywhere in observed + future."""
+        """FoAR labels: contact if the net-force magnitude exceeds the task's threshold anywhere in the observed +
+        future window; padded future frames (past the end, or without a valid reading) do not count."""
         if keys.CONTACT_LABEL in batch:
             return batch[keys.CONTACT_LABEL]
         forces = torch.cat([batch[keys.OBS_NET_FORCE][:, None], batch[keys.FUTURE_NET_FORCE]], dim=1)
-        return (forces.norm(dim=-1) > self.cfg.contact_gating.force_threshold_newton).any(dim=1)
+        above = forces.norm(dim=-1) > self.cfg.contact_gating.force_threshold_newton
+        if keys.FUTURE_NET_FORCE_IS_PAD in batch:
+            pad = batch[keys.FUTURE_NET_FORCE_IS_PAD].bool()
+            above = above & ~torch.cat([torch.zeros_like(pad[:, :1]), pad], dim=1)
+        return above.any(dim=1)
+
+    def _guide_and_condition(
+        self, batch: Mapping[str, Any], visual: torch.Tensor, tactile: torch.Tensor | None,
+        generator: torch.Generator | None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor | None]:
+        """(action-head condition, fusion info, predicted future forces (B, H, 3) in model scale or None)."""
+        obs_force = self._scaled(batch[keys.OBS_NET_FORCE]) if keys.OBS_NET_FORCE in batch else None
+        predicted = None
+        if self.force_head is not None and self.cfg.guide in ("observed+predicted", "predicted"):
+            predicted = self.force_guide(torch.cat([visual, tactile], dim=-1)[:, None], generator)
+        guide = self._guide(obs_force, predicted) if self.cfg.fusion == "force_attention" else None
+        condition, info = self._fuse(visual, tactile, guide, batch)
+        return condition, info, predicted
 
     # ------------------------------------------------------------------------------------------- training
     def compute_loss(
         self, batch: Mapping[str, Any], force_loss_scale: float = 1.0, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Total loss L_pi + alpha * scale * L_ffp (+ FoAR's weighted BCE) and detached per-term metrics.
+        """Total loss L_pi + alpha * scale * L_ffp (+ FoAR's weighted BCE) and detached per-term metrics. Padded
+        action frames (``action_is_pad``) and padded future forces (``future_net_force_is_pad``) are left out.
 
         ``force_loss_scale`` carries the force-loss schedule (``ForceLossSchedule.weight(progress)``)."""
         b = keys.batch_size_of(batch)
@@ -131,26 +174,23 @@ class AdapTacPolicy(nn.Module):
         visual, tactile = self.encode(batch)
         metrics: dict[str, torch.Tensor] = {}
         loss = visual.new_zeros(())
-        obs_force = self._scaled(batch[keys.OBS_NET_FORCE]) if keys.OBS_NET_FORCE in batch else None
-        predicted = None
         if self.force_head is not None:
             if self.cfg.force_target == "future":
                 target = self._scaled(batch[keys.FUTURE_NET_FORCE])
+                target_pad = batch.get(keys.FUTURE_NET_FORCE_IS_PAD)
             else:
-                target = obs_force[:, None]
+                target, target_pad = self._scaled(batch[keys.OBS_NET_FORCE])[:, None], None
             force_cond = torch.cat([visual, tactile], dim=-1)[:, None]
-            force_loss, predicted = self.force_head.loss(target, force_cond, generator)
-            if self.cfg.force_head.detach_guide:
-                predicted = predicted.detach()
+            force_loss, _ = self.force_head.loss(target, force_cond, generator, is_pad=target_pad)
             loss = loss + self.cfg.force_loss_weight * force_loss_scale * force_loss
             metrics["force_loss"] = force_loss.detach()
-        guide = self._guide(obs_force, predicted) if self.cfg.fusion == "force_attention" else None
-        condition, info = self._fuse(visual, tactile, guide)
+        condition, info, _ = self._guide_and_condition(batch, visual, tactile, generator)
         if self.cfg.fusion == "contact_gating":
             contact_loss = ContactGatingFusion.loss(info["contact_logit"], self.contact_labels(batch))
             loss = loss + self.cfg.contact_gating.loss_weight * contact_loss
             metrics["contact_loss"] = contact_loss.detach()
-        action_loss, _ = self.action_head.loss(batch[keys.ACTION], condition, generator)
+        action_loss, _ = self.action_head.loss(batch[keys.ACTION], condition, generator,
+                                               is_pad=batch.get(keys.ACTION_IS_PAD))
         loss = loss + action_loss
         metrics["action_loss"] = action_loss.detach()
         if "attention" in info:
@@ -167,12 +207,9 @@ class AdapTacPolicy(nn.Module):
         b = keys.batch_size_of(obs)
         self._check(obs, b, training=False)
         visual, tactile = self.encode(obs)
-        obs_force = self._scaled(obs[keys.OBS_NET_FORCE]) if keys.OBS_NET_FORCE in obs else None
-        predicted = None
-        if self.force_head is not None:
+        condition, fusion_info, predicted = self._guide_and_condition(obs, visual, tactile, generator)
+        if self.force_head is not None and predicted is None:  # OFP / FFP without FFG: reported, not guiding
             predicted = self.force_head.sample(torch.cat([visual, tactile], dim=-1)[:, None], generator)
-        guide = self._guide(obs_force, predicted) if self.cfg.fusion == "force_attention" else None
-        condition, fusion_info = self._fuse(visual, tactile, guide)
         action = self.action_head.sample(condition, generator)
         info: dict[str, torch.Tensor | None] = {
             "attention": fusion_info.get("attention"),

@@ -1,8 +1,8 @@
 """Glue between ``policy.data`` batches and the model's batch contract (``policy.models.batch``), and micro-batching.
 
 ``policy.data.collate`` already produces the contract's keys, dtypes and cloud layout ((sum N, 4) int32 coords with
-the batch index first); it also carries bookkeeping keys (``*_is_pad``, ``pad_valid``, ``episode_index``,
-``frame_index``) the model does not read. ``model_batch`` keeps exactly the contract's keys and checks them, so a
+the batch index first); it also carries bookkeeping keys (``pad_valid``, ``episode_index``, ``frame_index``) the
+model does not read. ``model_batch`` keeps exactly the contract's keys and checks them, so a
 change on either side fails here with a message instead of deep inside the model.
 """
 
@@ -23,6 +23,8 @@ MODEL_KEYS = (
     contract.FUTURE_NET_FORCE,
     contract.ACTION,
     contract.CONTACT_LABEL,
+    contract.ACTION_IS_PAD,
+    contract.FUTURE_NET_FORCE_IS_PAD,
 )
 STACKED_KEYS = tuple(k for k in MODEL_KEYS if k not in (contract.CLOUD_COORDS, contract.CLOUD_FEATS))
 
@@ -45,7 +47,7 @@ def model_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
     for key in STACKED_KEYS:
         if key in batch:
             value = batch[key]
-            out[key] = value.to(torch.bool) if key == contract.CONTACT_LABEL else value.to(torch.float32)
+            out[key] = value.to(torch.bool) if key in contract.BOOL_KEYS else value.to(torch.float32)
     return out
 
 

@@ -26,6 +26,7 @@ from policy.models.ema import EMAConfig
 # DataConfig fields that are derived from the model (DataConfig.matching) and may not be set by hand.
 MODEL_DERIVED_DATA_FIELDS = ("action_horizon", "future_force_horizon", "use_color", "net_force_scale_newton")
 DEVICES = ("auto", "cpu", "cuda")
+PRETRAIN_AUTO = "auto"  # model.tactile_pretrained: pretrain the tactile encoder as the run's first step
 # PyYAML (YAML 1.1) reads 3e-4 as a string (it wants 3.0e-4); such strings are read as the numbers they spell.
 _SCIENTIFIC = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 
@@ -34,7 +35,12 @@ _SCIENTIFIC = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 class ModelSection:
     variant: str = "ours"  # a key of policy.config.VARIANTS (one paper row)
     size: str = "full"  # "full" (paper sizes) or "tiny" (tests, CPU smoke runs)
-    tactile_pretrained: str | None = None  # GAT encoder saved by `adaptac-collect pretrain-tactile`
+    # The tactile GAT's initial weights: "auto" = pretrain it (3DTacDex objective) on every episode of the dataset,
+    # failed and unlabelled ones included, as the first step of the run (``tactile_pretraining``); a path = an encoder
+    # saved by `adaptac-collect pretrain-tactile`; null = random (then the tactile lr must not be AdapTac's 1e-5).
+    tactile_pretrained: str | None = None
+    # Newtons per model unit of the net forces; null: from the dataset's largest net force (force_scale_from_data).
+    net_force_scale_newton: float | None = None
     # Nested PolicyConfig fields replaced after the variant is built, e.g. {"force_head": {"future_horizon": 10}}.
     overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -43,6 +49,8 @@ class ModelSection:
             raise ValueError(f"model.variant {self.variant!r} is unknown; choose one of {sorted(VARIANTS)}")
         if self.size not in ("full", "tiny"):
             raise ValueError(f"model.size must be 'full' or 'tiny', got {self.size!r}")
+        if self.net_force_scale_newton is not None and not self.net_force_scale_newton > 0:
+            raise ValueError(f"model.net_force_scale_newton must be positive or null, got {self.net_force_scale_newton}")
 
 
 @dataclass(frozen=True)
@@ -104,6 +112,25 @@ class ScheduleSection:
 
 
 @dataclass(frozen=True)
+class TactilePretrainingSection:
+    """The pretraining step of ``model.tactile_pretrained: auto`` (``policy.pretrain_tactile``; 3DTacDex's recipe)."""
+
+    steps: int = 10_000
+    batch_size: int = 512
+    eval_every: int = 200
+    # Curated datasets: pretrain on every episode that is not discarded (failures and unlabelled play included;
+    # the objective needs touch, not success); "success" restricts it to the training episodes.
+    label: str | None = None
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1 or self.eval_every < 1:
+            raise ValueError("tactile_pretraining.steps, batch_size and eval_every must be at least 1")
+
+
+UNTRAINED_TACTILE_MAX_LR = 1e-4  # a random tactile encoder trained below this rate stays close to random
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     model: ModelSection = field(default_factory=ModelSection)
     data: DataSection = field(default_factory=lambda: DataSection(dataset_root="episodes"))
@@ -117,6 +144,7 @@ class TrainConfig:
     grad_clip_norm: float | None = None  # optional global-norm clipping on top
     ema_enabled: bool = True
     ema: EMAConfig = field(default_factory=EMAConfig)
+    tactile_pretraining: TactilePretrainingSection = field(default_factory=TactilePretrainingSection)
     force_loss_schedule: ForceLossSchedule = field(default_factory=ForceLossSchedule)
     nan_guard_max_consecutive: int = 10  # abort after this many non-finite steps in a row
     seed: int = 233  # RISE's
@@ -201,7 +229,16 @@ def _merge(base: dict, update: dict, where: str) -> dict:
 
 
 def policy_config_from_dict(values: dict) -> PolicyConfig:
-    """The inverse of dataclasses.asdict(PolicyConfig) (checkpoints store the model config this way)."""
+    """The inverse of dataclasses.asdict(PolicyConfig) (checkpoints store the model config this way). Configs saved
+    before the fusion had variants are the released variant; their retired flags are dropped."""
+    values = copy.deepcopy(values)
+    fusion = values.get("fusion_attention")
+    if isinstance(fusion, dict) and "variant" not in fusion:
+        fusion["variant"] = "released"
+    for section, retired in (("force_head", "detach_guide"), ("contact_gating", "detach_features"),
+                             ("contact_gating", "classifier_hidden")):
+        if isinstance(values.get(section), dict):
+            values[section].pop(retired, None)
     return config_io.from_dict(PolicyConfig, values)
 
 
@@ -210,12 +247,12 @@ def build_policy_config(config: TrainConfig, with_pretrained: bool = True) -> Po
     m = config.model
     base = policy_config(m.variant, m.size)
     cfg = policy_config_from_dict(_merge(dataclasses.asdict(base), m.overrides, "")) if m.overrides else base
-    tactile = dataclasses.replace(
-        cfg.tactile,
-        learning_rate=config.optimizer.tactile_lr,
-        pretrained_path=m.tactile_pretrained if with_pretrained else None,
-    )
-    return dataclasses.replace(cfg, learning_rate=config.optimizer.lr, tactile=tactile)
+    pretrained = m.tactile_pretrained if with_pretrained and m.tactile_pretrained != PRETRAIN_AUTO else None
+    tactile = dataclasses.replace(cfg.tactile, learning_rate=config.optimizer.tactile_lr, pretrained_path=pretrained)
+    cfg = dataclasses.replace(cfg, learning_rate=config.optimizer.lr, tactile=tactile)
+    if m.net_force_scale_newton is not None:
+        cfg = dataclasses.replace(cfg, net_force_scale_newton=float(m.net_force_scale_newton))
+    return cfg
 
 
 def build_data_config(config: TrainConfig, model: PolicyConfig) -> DataConfig:

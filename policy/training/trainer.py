@@ -26,6 +26,8 @@ from policy.models.batch import to_device
 from policy.training import checkpoint as ckpt
 from policy.training.batches import model_batch, split_batch
 from policy.training.config import (
+    PRETRAIN_AUTO,
+    UNTRAINED_TACTILE_MAX_LR,
     TrainConfig,
     build_data_config,
     build_policy_config,
@@ -122,6 +124,11 @@ class Trainer:
         for attribute in ("normalizer", "stats", "hand_side"):
             if not hasattr(self.dataset, attribute):
                 raise TypeError(f"the training dataset must have a {attribute!r} attribute (as PolicyDataset has)")
+        self.policy_config = self._from_data(self.policy_config, resume_state)
+        self.data_config = build_data_config(config, self.policy_config)
+        if resume_state is None and config.model.tactile_pretrained == PRETRAIN_AUTO and self.policy_config.uses_tactile:
+            self.policy_config = self._pretrain_tactile(self.policy_config)
+        self._warn_if_tactile_untrained()
 
         w, b = self.ctx.world_size, config.batch_size
         self.global_batch = w * b
@@ -188,8 +195,80 @@ class Trainer:
             generator=torch.Generator().manual_seed(self.config.seed),
         )
 
+    # --------------------------------------------------------------------------------------- from the data
+    def _from_data(self, cfg: PolicyConfig, resume_state: dict | None) -> PolicyConfig:
+        """The force scale (and FoAR's contact threshold) the data call for, or the resumed run's."""
+        from policy.data.forces import force_scale_from_data
+
+        if resume_state is not None:
+            saved = policy_config_from_dict(resume_state["policy_config"])
+            return dataclasses.replace(cfg, net_force_scale_newton=saved.net_force_scale_newton,
+                                       contact_gating=dataclasses.replace(
+                                           cfg.contact_gating,
+                                           force_threshold_newton=saved.contact_gating.force_threshold_newton))
+        stats = self.dataset.stats
+        largest = float(stats.get("net_force_max_newton", 0.0))
+        clip = cfg.force_head.diffusion.clip_sample_range
+        if self.config.model.net_force_scale_newton is None:
+            cfg = dataclasses.replace(cfg, net_force_scale_newton=force_scale_from_data(largest, clip))
+            self.log(f"net forces: largest {largest:.2f} N in the data -> scale {cfg.net_force_scale_newton:.2f} N "
+                     f"per unit (the force head's range +-{clip:g} covers +-{clip * cfg.net_force_scale_newton:.1f} N)")
+        elif largest > clip * cfg.net_force_scale_newton:
+            message = (f"the data hold net forces up to {largest:.1f} N but model.net_force_scale_newton "
+                       f"{cfg.net_force_scale_newton:g} N with the force head's clip range +-{clip:g} covers only "
+                       f"+-{clip * cfg.net_force_scale_newton:.1f} N: predicted forces saturate during contact; "
+                       "set model.net_force_scale_newton: null to take the scale from the data")
+            warnings.warn(message, stacklevel=2)
+            self.log(f"WARNING: {message}")
+        gating = cfg.contact_gating
+        if cfg.fusion == "contact_gating" and gating.force_threshold_newton is None:
+            threshold = float(stats.get("contact_threshold_newton", float("nan")))
+            if not math.isfinite(threshold):
+                raise ValueError("FoAR needs a contact threshold and the data hold no force spread to choose one "
+                                 "from (no contact recorded?); set model.overrides.contact_gating."
+                                 "force_threshold_newton for the task")
+            cfg = dataclasses.replace(cfg, contact_gating=dataclasses.replace(gating, force_threshold_newton=threshold))
+            self.log(f"FoAR contact threshold from the data: {threshold:.2f} N (net-force magnitude)")
+        return cfg
+
+    def _pretrain_tactile(self, cfg: PolicyConfig) -> PolicyConfig:
+        """model.tactile_pretrained: auto: the 3DTacDex pretraining step on every episode of the dataset (reused
+        when this run's output folder already holds one made with the same settings)."""
+        from policy.pretrain_tactile import PretrainConfig, pretrain
+
+        section, data = self.config.tactile_pretraining, self.config.data
+        out = self.output_dir / "tactile" / "encoder.pt"
+        pre = PretrainConfig(episodes=list(data.episodes), dataset_root=data.dataset_root, cache_dir=data.cache_dir,
+                             data=self.data_config, model_size=self.config.model.size, steps=section.steps,
+                             batch_size=section.batch_size, eval_every=section.eval_every, seed=self.config.seed,
+                             device=str(self.ctx.device), out=str(out), label=section.label)
+        report = out.with_suffix(out.suffix + ".json")
+        wanted = json.loads(json.dumps(dataclasses.asdict(pre)))
+        if self.ctx.is_main:
+            previous = json.loads(report.read_text()).get("config") if report.is_file() and out.is_file() else None
+            if previous == wanted:
+                self.log(f"tactile pretraining: reusing {out}")
+            else:
+                self.log(f"tactile pretraining ({section.steps} steps) on every episode of the dataset -> {out}")
+                pretrain(pre, log=self.log if not self.quiet else (lambda *_: None))
+        self.ctx.barrier()
+        return dataclasses.replace(cfg, tactile=dataclasses.replace(cfg.tactile, pretrained_path=str(out)))
+
+    def _warn_if_tactile_untrained(self) -> None:
+        cfg = self.policy_config
+        if not cfg.uses_tactile or cfg.tactile.pretrained_path or self.config.model.tactile_pretrained:
+            return
+        if cfg.tactile.learning_rate < UNTRAINED_TACTILE_MAX_LR:
+            message = (f"the tactile encoder is random (model.tactile_pretrained: null) and trains at "
+                       f"optimizer.tactile_lr {cfg.tactile.learning_rate:g}, AdapTac's rate for fine-tuning a "
+                       "PRETRAINED encoder: it stays nearly random and the tactile input is close to noise. Set "
+                       "model.tactile_pretrained: auto (pretrain on the dataset first) or raise optimizer.tactile_lr")
+            warnings.warn(message, stacklevel=2)
+            self.log("WARNING: " + message)
+
     def _restore(self, state: dict) -> None:
-        built = dataclasses.asdict(build_policy_config(self.config, with_pretrained=False))
+        built = dataclasses.asdict(dataclasses.replace(
+            self.policy_config, tactile=dataclasses.replace(self.policy_config.tactile, pretrained_path=None)))
         saved = dataclasses.asdict(policy_config_from_dict(state["policy_config"]))
         saved["tactile"]["pretrained_path"] = None
         if built != saved:

@@ -1,0 +1,54 @@
+# "Ours" with the RELEASED code's fusion (AdapTac fuse_network.py: Linear projections, one post-norm decoder layer with
+# 8 heads, residual to the force query) instead of the paper's equations; everything else as configs/ours.yaml.
+# Full-size model and the released training recipe (POLICY.md: AdapTac/RISE train.py). Train with
+#   adaptac-train --config configs/ours_released_fusion.yaml data.dataset_root=episodes/<task>
+#   torchrun --nproc_per_node <GPUs> -m policy.train --config configs/ours_released_fusion.yaml data.dataset_root=...
+model:
+  variant: ours
+  size: full
+  # Net forces enter the model divided by this; null = from the data (largest net force x 1.1), so that the force
+  # head's clipped range covers every force of the task. AdapTac's code fixes it at 5 N.
+  net_force_scale_newton: null
+  overrides:
+    # The released code's fusion (FusionConfig variant "released"); configs/ours.yaml has the paper's equations.
+    fusion_attention:
+      variant: released
+      heads: 8
+  # The tactile GAT starts 3DTacDex-pretrained: "auto" pretrains it on every episode of the dataset (failed and
+  # unlabelled ones included; see tactile_pretraining) as the run's first step; or the path of an encoder from
+  # `adaptac-collect pretrain-tactile`. null = random, which with tactile_lr 1e-5 stays nearly random (warned).
+  tactile_pretrained: auto
+data:
+  dataset_root: episodes
+  cache_dir: cache
+  workspace: adaptac_l515  # AdapTac's L515 camera-frame crop; use `sim` for sim-rig episodes
+  num_workers: 8  # per rank
+  config:
+    voxel_size_m: 0.005
+# Per-rank batch; the global batch is batch_size x world size (AdapTac's config: 240, its launch script: 16).
+batch_size: 16
+epochs: 1000
+optimizer:
+  lr: 3.0e-4
+  tactile_lr: 1.0e-5
+  betas: [0.95, 0.999]
+  weight_decay: 1.0e-6
+schedule:
+  warmup_steps: 1000
+  min_lr_ratio: 0.0
+grad_clip_value: 5.0
+ema_enabled: false  # RISE / AdapTac train without EMA (their BatchNorm encoder); true averages BN statistics too
+tactile_pretraining:  # 3DTacDex's recipe (Adam 1e-3, batch 512); model.tactile_pretrained: auto runs it
+  steps: 10000
+  batch_size: 512
+force_loss_schedule:  # AdapTac: force-loss weight 0 until 50 % of training, linear to 1 at 75 %
+  start_fraction: 0.5
+  full_fraction: 0.75
+seed: 233
+checkpoint_every: 5000
+keep_checkpoints: 3
+log_every: 50
+plot_every: 1000
+output_dir: runs/ours_released_fusion
+device: auto
+find_unused_parameters: true
