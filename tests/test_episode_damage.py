@@ -365,3 +365,68 @@ def _only_chunks_or_tail_hit(hits, extents, data) -> bool:
     every other chunk (damage to the metadata record may make the file unrecoverable as an episode)."""
     first_chunk = extents[0][0]
     return all(lo >= first_chunk for lo, _ in hits)
+
+
+# ---- every chunk accounted for, even behind a consistent summary ----------------------------------------------------
+def rewrite_summary(path: Path, out: Path, drop_chunk: int) -> None:
+    """A copy of `path` whose summary no longer lists one chunk, with statistics adjusted to match and a correct
+    summary CRC: only the data section, which still holds the chunk, can tell."""
+    import zlib
+
+    from mcap.records import Footer, Statistics
+    from mcap.data_stream import RecordBuilder
+
+    data = path.read_bytes()
+    with Episode(path) as episode:
+        layout, summary = episode._layout, episode._summary
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    dropped = chunks[drop_chunk]
+    lost = Counter(m[0] for start, _, messages in chunk_extents(path) if start == dropped.chunk_start_offset
+                   for m in messages)
+    by_topic = {ch.topic: cid for cid, ch in summary.channels.items()}
+    stats = summary.statistics
+    counts = dict(stats.channel_message_counts)
+    for topic, n in lost.items():
+        counts[by_topic[topic]] -= n
+    kept = [c for c in chunks if c is not dropped]
+    builder = RecordBuilder()
+    for record in [*summary.schemas.values(), *summary.channels.values()]:
+        record.write(builder)
+    Statistics(message_count=sum(counts.values()), schema_count=stats.schema_count,
+               channel_count=stats.channel_count, attachment_count=stats.attachment_count,
+               metadata_count=stats.metadata_count, chunk_count=len(kept),
+               message_start_time=min(c.message_start_time for c in kept),
+               message_end_time=max(c.message_end_time for c in kept),
+               channel_message_counts=counts).write(builder)
+    for record in [*kept, *summary.attachment_indexes, *summary.metadata_indexes]:
+        record.write(builder)
+    section = builder.end()
+    start = layout.summary_start
+
+    def footer(crc: int) -> bytes:
+        builder = RecordBuilder()
+        Footer(summary_start=start, summary_offset_start=0, summary_crc=crc).write(builder)
+        return builder.end()
+
+    crc = zlib.crc32(footer(0)[:-4], zlib.crc32(section))  # the CRC covers the footer up to its own field
+    out.write_bytes(data[:start] + section + footer(crc) + b"\x89MCAP0\r\n")
+
+
+def test_a_chunk_the_index_does_not_list_is_reported(small_episode, tmp_path):
+    path, _, original, extents = small_episode
+    hidden = tmp_path / "hidden.mcap"
+    rewrite_summary(path, hidden, drop_chunk=len(extents) // 2)
+    with pytest.raises(CorruptEpisodeError, match="unaccounted bytes in the data section") as excinfo:
+        Episode(hidden)
+    assert str(hidden) in str(excinfo.value) and "adaptac-collect repair" in str(excinfo.value)
+    # skip mode opens it, says so, and the reads return what the index lists
+    with Episode(hidden, on_damage="skip") as episode:
+        assert episode.damage.damaged and "unaccounted" in episode.damage.describe()
+    # repair walks the data section itself: every message comes back
+    report = repair(hidden, tmp_path / "back.mcap")
+    assert report.messages == len(original) and Counter(read_all(tmp_path / "back.mcap")) == Counter(original)
+
+
+def test_the_damage_mode_is_checked(small_episode):
+    with pytest.raises(ValueError, match="on_damage"):
+        Episode(small_episode[0], on_damage="ignore")
