@@ -10,6 +10,7 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+from adaptac_collect.errors import AdaptacError
 from viewer.index import LABELS, UNLABELLED, CurationIndex, EpisodeRecord
 
 REPORT_FILENAME = "curation_report.html"
@@ -243,3 +244,118 @@ def write_report(index: CurationIndex, output: Path | None = None) -> Path:
     output = Path(output) if output else index.root / REPORT_FILENAME
     output.write_text(build_report(index), encoding="utf-8")
     return output
+
+
+# ---- attention over the stages of a rollout (`adaptac-collect plot-attention EPISODE`) ---------------------------
+ATTENTION_COLORS = {"visual": "#7b4fa0", "tactile": "#2f6fd0"}  # the paper's attention bars: purple, blue
+STAGE_SHADES = {"reach": "#f2f2f2", "contact": "#fde9c9", "manipulate": "#dcefdc"}
+ATTENTION_PLOT_SIZE_IN = (8.0, 4.5)
+ATTENTION_PLOT_DPI = 120
+
+
+class AttentionPlotError(AdaptacError, ValueError):
+    """An episode has no attention to plot."""
+
+
+@dataclass(frozen=True)
+class AttentionTrace:
+    """The fusion weights of one rollout: (N,) seconds from the episode start, (N, K) weights with K labels; the
+    task check's stages as (stage, seconds it began) and its outcome (or None)."""
+
+    episode: str
+    times_s: list[float]
+    weights: list[list[float]]
+    labels: list[str]
+    stages: list[tuple[str, float]]
+    outcome: dict | None
+
+    def stage_means(self) -> dict[str, list[float]]:
+        """Mean weight per label over each stage's span (stages with no attention sample are left out)."""
+        bounds = [t for _, t in self.stages[1:]] + [math.inf]
+        out = {}
+        for (stage, start), end in zip(self.stages, bounds):
+            rows = [w for t, w in zip(self.times_s, self.weights) if start <= t < end]
+            if rows:
+                out[stage] = [sum(column) / len(rows) for column in zip(*rows)]
+        return out
+
+
+def read_attention(episode_path) -> AttentionTrace:
+    import json
+
+    from adaptac_collect.contract import schema
+    from adaptac_collect.contract.reader import Episode
+
+    with Episode(episode_path) as episode:
+        start = episode.info.start_time_ns
+        times, weights, labels = [], [], None
+        for sample in episode.messages(schema.TOPIC_POLICY_ATTENTION):
+            times.append((sample.log_time_ns - start) / 1e9)
+            weights.append([float(w) for w in sample.message.weights])
+            labels = labels or list(sample.message.labels)
+        end = episode.end_record or {}
+    if not times:
+        raise AttentionPlotError(f"{episode_path} has no {schema.TOPIC_POLICY_ATTENTION} messages: record a rollout "
+                                 "of a force-guided fusion variant (ours, ours_wo_ffpg, ...) with `eval` or "
+                                 "`run-policy`")
+    stages = [(name, (ns - start) / 1e9) for name, ns in json.loads(end.get("task_stages", "[]"))]
+    outcome = json.loads(end["task_outcome"]) if end.get("task_outcome") else None
+    return AttentionTrace(str(episode_path), times, weights, labels or [f"w{k}" for k in range(len(weights[0]))],
+                          stages or [("rollout", 0.0)], outcome)
+
+
+def write_attention_plot(episode_path, output=None) -> Path:
+    """A PNG of the visual vs tactile attention of one rollout over time, its stages shaded, with the per-stage
+    means written over each stage (as the paper's attention figure gives them)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trace = read_attention(episode_path)
+    output = Path(output) if output else Path(episode_path).with_suffix(".attention.png")
+    fig, ax = plt.subplots(figsize=ATTENTION_PLOT_SIZE_IN, dpi=ATTENTION_PLOT_DPI)
+    try:
+        end_s = max(trace.times_s[-1], trace.stages[-1][1]) + 0.2
+        bounds = [t for _, t in trace.stages[1:]] + [end_s]
+        means = trace.stage_means()
+        for (stage, start), stop in zip(trace.stages, bounds):
+            ax.axvspan(start, stop, color=STAGE_SHADES.get(stage, "#eeeeee"), zorder=0)
+            text = stage
+            if stage in means:
+                text += "\n" + " / ".join(f"{label[0]} {w:.2f}" for label, w in zip(trace.labels, means[stage]))
+            ax.text((start + stop) / 2, 1.02, text, ha="center", va="bottom", fontsize=8)
+        for k, label in enumerate(trace.labels):
+            ax.plot(trace.times_s, [w[k] for w in trace.weights], marker=".", label=label,
+                    color=ATTENTION_COLORS.get(label))
+        ax.set_xlim(0, end_s)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("time in the rollout (s)")
+        ax.set_ylabel("attention weight")
+        verdict = ""
+        if trace.outcome:
+            verdict = f" - {trace.outcome.get('task')}: {'success' if trace.outcome.get('success') else 'failure'}"
+        ax.set_title(f"{Path(trace.episode).name}{verdict}", fontsize=9, pad=28)
+        ax.legend(loc="lower right", fontsize=8)
+        fig.tight_layout()
+        output.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(output)
+    finally:
+        plt.close(fig)
+    return output
+
+
+def cmd_plot_attention(args) -> int:
+    for episode in args.episodes:
+        output = Path(args.out) / (Path(episode).stem + ".attention.png") if args.out else None
+        print(f"wrote {write_attention_plot(episode, output)}")
+    return 0
+
+
+def register(sub) -> None:
+    plot = sub.add_parser("plot-attention", help="PNG of a rollout's visual vs tactile attention over its stages",
+                          description="Plot the force-guided fusion weights (/policy/attention) of recorded rollouts "
+                                      "over time, the task check's stages (reach, contact, manipulate) shaded.")
+    plot.add_argument("episodes", nargs="+", metavar="EPISODE")
+    plot.add_argument("--out", metavar="DIR", help="folder for the PNGs (default: beside each episode)")
+    plot.set_defaults(func=cmd_plot_attention)

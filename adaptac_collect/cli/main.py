@@ -134,8 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _extension_commands():
     """Sub-commands that live with their packages (retarget, viewer, policy, drivers)."""
     registrars = []
-    for module_name in ("adaptac_collect.cli.devices", "adaptac_collect.cli.retarget", "viewer.cli", "policy.cli",
-                        "policy.lerobot_export"):
+    for module_name in ("adaptac_collect.cli.devices", "adaptac_collect.cli.retarget", "viewer.cli", "viewer.report",
+                        "policy.cli", "policy.evaluate", "policy.lerobot_export"):
         try:
             module = __import__(module_name, fromlist=["register"])
         except ModuleNotFoundError as exc:

@@ -1,0 +1,165 @@
+"""The sim rig's tasks on real MuJoCo: each paper task's scripted expert succeeds and doing nothing / an open hand
+fails, the placement comes from the seed inside the 35 x 35 cm workspace, bad task names and object configs are
+named, the L515 depth noise behaves like the camera's, and `record --task` writes episodes that `index` labels from
+their task check."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from adaptac_collect.config_io import ConfigError
+from adaptac_collect.contract.reader import Episode
+from adaptac_collect.session.record_config import load_record_config
+from adaptac_collect.sim import SimRig, SimRigConfig
+from adaptac_collect.sim.config import DepthNoiseConfig, ObjectSpec
+from adaptac_collect.sim.depth_noise import apply_depth_noise
+from adaptac_collect.sim.scripted_operator import OPEN_HAND_Q
+from adaptac_collect.sim.tasks import PAPER_TASKS, TaskConfig, TaskError, make_task
+
+STEP_S = 0.05  # how often the test loop ticks the expert and the check (the recorder ticks faster)
+
+
+def rollout(name: str, seed: int, mode: str = "expert", max_steps: int = 300):
+    """Run task `name` on seed `seed` without a camera: "expert", "nothing" (no command at all) or "open" (the
+    expert's arm motion with the hand held open). -> (outcome, monitor)."""
+    task = make_task(TaskConfig(name=name, max_steps=max_steps))
+    rig = SimRig(task.rig_config(SimRigConfig(camera_enabled=False), seed))
+    try:
+        rig.use_lockstep()
+        monitor, expert = task.monitor(rig), task.expert(rig, seed)
+        t = 0.0
+        while not monitor.done:
+            pose, q = expert.act(t)
+            if mode != "nothing":
+                rig.set_tcp_target(pose)
+                rig.set_hand_target(np.asarray(OPEN_HAND_Q) if mode == "open" else q)
+            rig.advance(STEP_S)
+            t += STEP_S
+            monitor.sample()
+        return monitor.outcome(), monitor
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("name", PAPER_TASKS)
+def test_the_expert_succeeds_and_doing_nothing_or_an_open_hand_fails(name):
+    outcome, monitor = rollout(name, seed=7)
+    assert outcome.success and outcome.task == name, outcome
+    assert 10 < outcome.steps < 300 and outcome.detail.startswith("success")
+    assert [s for s, _ in monitor.stages] == ["reach", "contact", "manipulate"]
+    assert [ns for _, ns in monitor.stages] == sorted(ns for _, ns in monitor.stages)
+    idle, idle_monitor = rollout(name, seed=7, mode="nothing", max_steps=60)
+    assert not idle.success and idle.steps == 60 and idle.detail.startswith("failure")
+    assert [s for s, _ in idle_monitor.stages] == ["reach"]  # never touched
+    open_hand, _ = rollout(name, seed=7, mode="open", max_steps=100)
+    assert not open_hand.success, open_hand
+
+
+def test_placement_comes_from_the_seed_inside_the_workspace():
+    task = make_task("reorient")
+    centres, yaws = [], []
+    for seed in range(12):
+        config = task.rig_config(SimRigConfig(camera_enabled=False), seed)
+        (cup,) = config.objects
+        assert config == task.rig_config(SimRigConfig(camera_enabled=False), seed)  # deterministic
+        assert task.in_workspace(cup.position) and config.depth_noise.enabled
+        assert 30 <= abs(np.degrees(cup.yaw_rad)) <= 90  # target 0 +- U(30, 90)
+        centres.append(cup.position[:2])
+        yaws.append(cup.yaw_rad)
+    spread = np.ptp(np.array(centres), axis=0)
+    assert np.all(spread > 0.1) and np.all(spread <= 0.35)  # the 35 cm square, well covered
+    box = make_task("open_box").rig_config(SimRigConfig(), 3).hinged_boxes[0]
+    assert make_task("open_box").in_workspace(box.position)
+    assert not make_task(TaskConfig(name="flip", depth_noise=False)).rig_config(SimRigConfig(), 0).depth_noise.enabled
+
+
+def test_bad_task_names_and_object_configs_are_named():
+    with pytest.raises(TaskError, match="unknown sim task 'open_door': choose one of pick_cube, open_box"):
+        make_task("open_door")
+    with pytest.raises(ConfigError, match=r"task.object: object 'mug': a cylinder needs 2 positive half-size"):
+        load_record_config(None, ["task.object={name: mug, shape: cylinder, size: [0.03], position: [0.5, 0, 0]}"])
+    with pytest.raises(ConfigError, match=r"shape must be one of \('box', 'cylinder', 'sphere'\), got 'cone'"):
+        load_record_config(None, ["task.object={name: x, shape: cone, size: [0.1], position: [0.5, 0, 0]}"])
+    with pytest.raises(ValueError, match="rgba needs 4 values in"):
+        ObjectSpec("sponge", "box", (0.05, 0.03, 0.01), (0.5, 0, 0.01), rgba=(1.0, 0.5, 0.0))
+    with pytest.raises(ValueError, match="friction must be positive"):
+        ObjectSpec("sponge", "box", (0.05, 0.03, 0.01), (0.5, 0, 0.01), friction=0.0)
+    with pytest.raises(ConfigError, match="task.box: hinged box 'box': open_stop_rad must lie past the vertical"):
+        load_record_config(None, ["task.box={open_stop_rad: 1.2}"])
+    big = ObjectSpec("slab", "box", (0.3, 0.3, 0.01), (0.5, 0, 0.01))
+    with pytest.raises(TaskError, match="does not fit the 35 cm workspace"):
+        make_task(TaskConfig(name="flip", object=big)).rig_config(SimRigConfig(), 0)
+
+
+def test_an_unseen_object_by_config_is_used_and_judged():
+    eraser = ObjectSpec("eraser", "box", (0.06, 0.025, 0.012), (0.5, 0, 0.012), mass=0.04, rgba=(0.2, 0.3, 0.8, 1),
+                        friction=1.0)
+    task = make_task(TaskConfig(name="flip", object=eraser))
+    config = task.rig_config(SimRigConfig(camera_enabled=False), 2)
+    assert [o.name for o in config.objects] == ["eraser"] and config.objects[0].mass == 0.04
+    with SimRig(config) as rig:
+        assert task.goal(rig, task.object_state(rig)) == (False, "sponge turned 0 deg from flat (goal 90 +- 15)")
+
+
+def test_l515_depth_noise_grows_with_depth_drops_dark_and_shiny_pixels_and_is_repeatable():
+    config = DepthNoiseConfig(enabled=True, edge_hole_probability=1.0, dark_hole_probability=1.0,
+                              shiny_hole_probability=1.0)
+    depth = np.full((64, 128), 500, np.uint16)
+    depth[:, 64:] = 2000  # a near and a far half: an edge between them
+    colour = np.full((64, 128, 3), 128, np.uint8)
+    colour[:8, :8] = 10  # dark
+    colour[-8:, :8] = 255  # specular
+    noisy = apply_depth_noise(depth, colour, config, seed=3, frame_index=5)
+    assert np.array_equal(noisy, apply_depth_noise(depth, colour, config, seed=3, frame_index=5))
+    assert not np.array_equal(noisy, apply_depth_noise(depth, colour, config, seed=3, frame_index=6))
+    assert np.all(noisy[:8, :8] == 0) and np.all(noisy[-8:, :8] == 0)
+    assert np.all(noisy[:, 63:65] == 0)  # both sides of the depth edge
+    near = noisy[10:-10, 4:60].astype(float) - 500
+    far = noisy[10:-10, 68:124].astype(float) - 2000
+    assert 0.8 * (1.0 + 2.5 * 0.25) < near.std() < 1.2 * (1.0 + 2.5 * 0.25)
+    assert 0.9 * (1.0 + 2.5 * 4.0) < far.std() < 1.1 * (1.0 + 2.5 * 4.0)
+    assert np.array_equal(apply_depth_noise(depth, colour, DepthNoiseConfig(), 3, 5), depth)  # off: untouched
+
+
+def _cli(*args) -> subprocess.CompletedProcess:
+    result = subprocess.run([sys.executable, "-m", "adaptac_collect.cli", *args], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, f"{args}: {result.stdout[-1500:]}\n{result.stderr[-1500:]}"
+    return result
+
+
+SMALL = ("--set", "sim.image_width=96", "--set", "sim.image_height=72", "--set", "sim.camera_hz=10", "--quiet")
+
+
+@pytest.mark.slow
+def test_recorded_expert_episodes_are_labelled_by_index_from_their_task_check(tmp_path):
+    _cli("record", "--rig", "sim", "--task", "reorient", "--out", str(tmp_path), *SMALL)
+    # a step limit the expert cannot make: a failure, judged and ended by the check
+    _cli("record", "--rig", "sim", "--task", "reorient", "--out", str(tmp_path), "--set", "task.max_steps=5",
+         "--set", "sim.seed=1", *SMALL)
+    outcomes = {}
+    for path in sorted((tmp_path / "reorient").glob("*.mcap")):
+        with Episode(path) as episode:
+            outcome = json.loads(episode.end_record["task_outcome"])
+            stages = json.loads(episode.end_record["task_stages"])
+            assert set(outcome) == {"task", "success", "detail", "steps"} and outcome["task"] == "reorient"
+            assert stages[0][0] == "reach" and stages[0][1] >= episode.info.start_time_ns
+            if not outcome["success"]:
+                assert outcome["steps"] == 5 and episode.duration_s < 1.5  # the check ended the episode
+            outcomes[path.relative_to(tmp_path).as_posix()] = outcome["success"]
+    assert sorted(outcomes.values()) == [False, True]
+    _cli("index", str(tmp_path))
+    listing = _cli("ls", str(tmp_path)).stdout
+    for rel, success in outcomes.items():
+        line = next(row for row in listing.splitlines() if row.startswith(rel))
+        assert ("success" if success else "failure") in line.split()
+    # a person's label wins over the check's
+    failed = next(rel for rel, success in outcomes.items() if not success)
+    _cli("label", str(tmp_path / failed), "--discard")
+    _cli("index", str(tmp_path), "--rebuild")
+    assert "discard" in next(row for row in _cli("ls", str(tmp_path)).stdout.splitlines() if row.startswith(failed))
