@@ -142,6 +142,18 @@ def test_incremental_scans_and_rebuilds_are_idempotent(dataset):
     assert kept.label == "success" and kept.tags == ["keep"]
 
 
+def test_rows_an_older_adaptac_called_ok_are_re_derived(dataset):
+    """An index written before the integrity checks listed a damaged episode as ok: a re-scan must not trust it."""
+    with CurationIndex(dataset) as index:
+        index.scan()
+        with index.transaction() as db:  # what the old scan stored: ok, analysed by quality checks v1
+            db.execute("UPDATE episodes SET status = 'ok', error = NULL, analyzer_version = 1 WHERE path = ?",
+                       ("pick_cube/flipped.mcap",))
+        again = index.scan()
+        assert again.changed == ["pick_cube/flipped.mcap"]
+        assert index.get(dataset / "pick_cube/flipped.mcap").status == "corrupt"
+
+
 LABELLER = textwrap.dedent("""
     import sys, time
     from pathlib import Path

@@ -43,6 +43,10 @@ LABELS = ("success", "failure", "discard")
 UNLABELLED = "unlabelled"
 STATUS_OK = "ok"
 STATUS_CORRUPT = "corrupt"
+# What a row was derived with: the quality checks' version and the integrity checks' (bumped when damage that used to
+# pass is now found), so a re-scan re-derives rows that an older adaptac called ok.
+INTEGRITY_CHECKS_VERSION = 2
+ROW_VERSION = ANALYZER_VERSION * 1000 + INTEGRITY_CHECKS_VERSION
 FLAG_LOST_MESSAGES = "lost_messages"  # one per topic of a damaged episode: how many of its messages are lost
 INDEX_SCHEMA_VERSION = 1
 
@@ -180,7 +184,7 @@ def file_sha256(path: Path, block_bytes: int = IndexConfig.hash_block_bytes) -> 
 def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[dict, list[tuple[str, str, float]]]:
     """-> (derived columns except size/mtime/hash/indexed_at, flags) for one file. Never raises: a damaged or
     unexpected file comes back with its status and reason (runs in worker processes, too)."""
-    row: dict = {"status": STATUS_OK, "error": None, "analyzer_version": ANALYZER_VERSION}
+    row: dict = {"status": STATUS_OK, "error": None, "analyzer_version": ROW_VERSION}
     flags: list[tuple[str, str, float]] = []
     episode = None
     try:
@@ -379,7 +383,7 @@ class CurationIndex:
             except FileNotFoundError:
                 continue  # removed while scanning
             row = known.get(rel)
-            current = row is not None and row["analyzer_version"] == ANALYZER_VERSION
+            current = row is not None and row["analyzer_version"] == ROW_VERSION
             if current and row["size"] == stat.st_size and row["mtime_ns"] == stat.st_mtime_ns:
                 report.unchanged += 1
                 continue
