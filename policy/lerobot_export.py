@@ -23,7 +23,7 @@ action                          float32 (25,)     the commanded TCP + 16 joint t
 
 ``timestamp`` is frame_index / fps, as LeRobot needs it to find video frames; the episode's own timeline is kept in
 meta/episodes: frame time = ``adaptac/start_offset_s`` (seconds from the episode's first message; trims included)
-+ timestamp, and ``adaptac/source`` names the episode file. The task string is the episode's recorded task.
++ timestamp, and ``adaptac/source`` names the episode file. The task string is the episode's recorded task, or its text from ``--task-text NAME=TEXT``.
 
 The dataset is written into DIR.partial-<pid> and renamed to DIR when complete: a failed export leaves no dataset.
 ``--push-to-hub`` uploads the finished folder with huggingface_hub (``HfApi().upload_folder``) and tags it v3.0,
@@ -78,6 +78,9 @@ class ExportConfig:
     repo_id: str | None = None  # recorded in the README line; the hub repository for --push-to-hub
     camera: str | None = None  # None: the only camera of the episodes
     action_source: str = "auto"  # as DataConfig.action_source: /action, else arm + hand commands
+    # recorded task name -> the task string of the LeRobot dataset (language-conditioned policies read it); a task
+    # not listed keeps its recorded name
+    task_text: dict[str, str] = field(default_factory=dict)
     writer: LeRobotWriterConfig = field(default_factory=LeRobotWriterConfig)
 
 
@@ -230,7 +233,7 @@ def export_lerobot(dataset_root: os.PathLike | str, out: os.PathLike | str, conf
                 elif episode.info.hand_side != writer_hand:
                     raise ExportError(f"{path} is a {episode.info.hand_side} hand episode, the first was "
                                       f"{writer_hand}; export one hand side per dataset (label or trim accordingly)")
-                writer.start_episode(episode.info.task)
+                writer.start_episode(config.task_text.get(episode.info.task, episode.info.task))
                 first_ns = None
                 for frame, time_ns in episode_frames(episode, fps, config):
                     first_ns = time_ns if first_ns is None else first_ns
@@ -292,13 +295,22 @@ def cmd_export_lerobot(args) -> int:
         raise ExportError(f"--label must be success, failure or any (every label but discard), got {args.label!r}")
     if args.push_to_hub and not args.repo_id:
         raise ExportError("--push-to-hub needs --repo-id USER/NAME")
+    task_text = {}
+    for item in args.task_text or []:
+        name, sep, text = item.partition("=")
+        if not sep or not name or not text.strip():
+            raise ExportError(f"--task-text takes NAME=TEXT (the recorded task name, then its description), got "
+                              f"{item!r}")
+        task_text[name] = text.strip()
     writer = LeRobotWriterConfig(video_codec=args.video_codec)
-    config = ExportConfig(label=label, fps=args.fps, repo_id=args.repo_id, camera=args.camera, writer=writer)
+    config = ExportConfig(label=label, fps=args.fps, repo_id=args.repo_id, camera=args.camera, task_text=task_text,
+                          writer=writer)
     report = export_lerobot(args.dataset, args.out, config, progress=None if args.quiet else print)
     repo_id = args.repo_id or report.root.name
     print(f"exported {len(report.episodes)} episodes, {report.frames} frames at {report.fps} fps to {report.root} "
           f"in {report.seconds:.1f} s")
-    print(f"  load it: LeRobotDataset({repo_id!r}, root={str(report.root)!r})")
+    print(f"  load it: LeRobotDataset({repo_id!r}, root={str(report.root)!r})  (add video_backend='pyav' where "
+          "FFmpeg's shared libraries are not installed)")
     if args.push_to_hub:
         print(f"  pushed to {push_to_hub(report.root, args.repo_id, private=args.private)}")
     return 0
@@ -317,6 +329,9 @@ def register(sub) -> None:
     parser.add_argument("--fps", type=int, help="frames per second (default: the colour camera's rate)")
     parser.add_argument("--repo-id", help="hub repository USER/NAME (printed in the load line; used by --push-to-hub)")
     parser.add_argument("--camera", help="the camera to export (default: the episodes' only camera)")
+    parser.add_argument("--task-text", action="append", metavar="NAME=TEXT",
+                        help="the dataset's task string for a recorded task, e.g. --task-text 'pick_cube=pick up the "
+                             "red cube' (repeatable; default: the recorded task name)")
     parser.add_argument("--video-codec", default=LeRobotWriterConfig.video_codec,
                         choices=("libsvtav1", "h264", "hevc"), help="colour video codec (default libsvtav1, LeRobot's)")
     parser.add_argument("--push-to-hub", action="store_true", help="upload to the hub repository --repo-id")

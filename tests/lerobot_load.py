@@ -2,6 +2,8 @@
 
     .venv-lerobot/bin/python tests/lerobot_load.py DATASET_DIR OUT.npz [pyav|torchcodec]
 
+Without a backend, LeRobot's default decoder (torchcodec; it needs FFmpeg's shared libraries on the system).
+
 This file imports nothing of adaptac: it runs in the separate environment that has lerobot (examples/
 requirements-lerobot.txt). tests/test_export_lerobot.py compares what it dumps with the episodes.
 """
@@ -39,7 +41,8 @@ def main(root: str, out: str, backend: str | None) -> None:
     arrays.update({f"image:{key}": np.stack(v) for key, v in images.items()})
     meta = {"num_episodes": dataset.num_episodes, "num_frames": dataset.num_frames, "fps": dataset.fps,
             "lengths": [int(n) for n in dataset.meta.episodes["length"]], "tasks": tasks,
-            "camera_keys": list(images), "stats_keys": sorted(dataset.meta.stats)}
+            "camera_keys": list(images), "stats_keys": sorted(dataset.meta.stats),
+            "video_backend": dataset.video_backend}
     np.savez(out, meta=json.dumps(meta), **arrays)
 
 

@@ -7,6 +7,7 @@ colour within the video codec's loss, frame counts and timestamps per episode, t
 
 from __future__ import annotations
 
+import ctypes.util
 import json
 import os
 import subprocess
@@ -35,6 +36,7 @@ SIM_SETTINGS = ["sim.image_width=96", "sim.image_height=64", f"sim.camera_hz={FP
 EPISODES = (("pick/ep0.mcap", "pick_cube"), ("pick/ep1.mcap", "pick_cube"),
             ("box/ep2.mcap", "open_box"))
 TRIM = (0.5, 1.5)  # on ep1
+TASK_TEXT = "pick up the cube"  # the dataset's task string for pick_cube
 FLOAT32_RTOL = 1e-6
 VIDEO_MEAN_ABS_MAX = 8.0  # AV1 at LeRobot's CRF 30 on a 96x64 sim frame, 0-255 levels
 LEROBOT_VENVS = (REPO / ".venv-lerobot", Path("/tmp/lerobot-venv"))
@@ -68,7 +70,8 @@ def dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def exported(dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("lerobot_out") / "cube"
-    assert main(["export-lerobot", str(dataset), "--out", str(out), "--quiet"]) == 0
+    assert main(["export-lerobot", str(dataset), "--out", str(out), "--quiet", "--task-text",
+                 f"pick_cube={TASK_TEXT}"]) == 0
     return out
 
 
@@ -157,8 +160,8 @@ def test_export_holds_the_curated_episodes_with_their_trims_tasks_and_frame_coun
     assert episodes[0]["length"] > episodes[1]["length"]
     assert [e["dataset_from_index"] for e in episodes] == [0, episodes[0]["length"]]
     tasks = pd.read_parquet(exported / "meta/tasks.parquet")
-    assert list(tasks.index) == ["pick_cube"] and list(tasks["task_index"]) == [0]
-    assert [e["tasks"] for e in episodes] == [["pick_cube"]] * 2
+    assert list(tasks.index) == [TASK_TEXT] and list(tasks["task_index"]) == [0]
+    assert [e["tasks"] for e in episodes] == [[TASK_TEXT]] * 2
 
 
 def test_state_action_tactile_and_depth_round_trip_against_the_reader(dataset, exported):
@@ -284,6 +287,8 @@ def test_no_curated_episodes_or_an_unknown_label_is_a_clear_error(dataset, tmp_p
         main(["export-lerobot", str(dataset), "--out", str(tmp_path / "y"), "--label", "great"])
     assert exit_info.value.code == 2
     assert "invalid choice: 'great'" in capsys.readouterr().err
+    assert main(["export-lerobot", str(dataset), "--out", str(tmp_path / "v"), "--task-text", "pick_cube"]) == 1
+    assert "--task-text takes NAME=TEXT" in capsys.readouterr().err
     with pytest.raises(ExportError, match="label must be one of"):
         export_lerobot(dataset, tmp_path / "z", ExportConfig(label="great"))
     with pytest.raises(ExportError, match="run `adaptac-collect index"):
@@ -310,11 +315,14 @@ def test_lerobots_own_loader_reads_every_frame(dataset, exported, tmp_path):
     if python is None:
         pytest.skip(f"LeRobot's own loader runs in a separate venv, absent here; create it: {LEROBOT_SETUP}")
     dump = tmp_path / "dump.npz"
-    done = subprocess.run([python, str(REPO / "tests/lerobot_load.py"), str(exported), str(dump), "pyav"],
+    # LeRobot's default video decoder (torchcodec) loads FFmpeg's shared libraries; without them, its PyAV backend
+    backend = [] if ctypes.util.find_library("avcodec") else ["pyav"]
+    done = subprocess.run([python, str(REPO / "tests/lerobot_load.py"), str(exported), str(dump), *backend],
                           capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert done.returncode == 0, done.stderr[-3000:]
     loaded = np.load(dump)
     meta = json.loads(str(loaded["meta"]))
+    assert meta["video_backend"] == (backend[0] if backend else "torchcodec")
     frames = _frames(exported)
     episodes = _episodes_table(exported)
     assert meta["num_episodes"] == 2 and meta["lengths"] == [e["length"] for e in episodes]
@@ -322,7 +330,7 @@ def test_lerobots_own_loader_reads_every_frame(dataset, exported, tmp_path):
     for key in ("observation.state", "action", "observation.tactile", "observation.tactile_valid", "timestamp",
                 "episode_index", "frame_index"):
         np.testing.assert_array_equal(loaded[key], frames[key], err_msg=key)
-    assert meta["tasks"] == ["pick_cube"] * meta["num_frames"]
+    assert meta["tasks"] == [TASK_TEXT] * meta["num_frames"]
     depth = np.stack([__import__("cv2").imdecode(np.frombuffer(b, np.uint8), -1) for b in
                       frames["observation.depth.main"]])
     np.testing.assert_array_equal(loaded["image:observation.depth.main"][..., 0], depth)
