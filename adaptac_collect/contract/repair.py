@@ -12,6 +12,7 @@ Every shape of damage gives either a verified episode or an EpisodeError that sa
 
 from __future__ import annotations
 
+import bisect
 import io
 import mmap
 import os
@@ -131,11 +132,13 @@ class _Salvage:
         self.schema_ids: dict[int, int] = {}
         self.channel_ids: dict[int, int] = {}
         self.metadata_names: set[str] = set()
+        self._searches: dict[bytes, tuple[int, int | None]] = {}  # signature -> (searched from, first valid hit)
 
     # ---- finding the next record after damage -----------------------------------------------------------------
     def resync(self, after: int) -> int:
         """The first position past `after` where a record provably starts (the file's size when none does)."""
-        candidates = [o for o in self.hints.offsets if o > after][:1]
+        k = bisect.bisect_right(self.hints.offsets, after)
+        candidates = self.hints.offsets[k : k + 1]
         for signature, distance in _CHUNK_SIGNATURES:
             candidates += self._signature_hit(signature, distance, after, Opcode.CHUNK)
         for signature, distance in _METADATA_SIGNATURES:
@@ -145,11 +148,19 @@ class _Salvage:
 
     def _signature_hit(self, signature: bytes, distance: int, after: int, opcode: int) -> list[int]:
         search_from = after + 1 + distance
+        # A search answers every later one that starts before its hit: without this, a signature that no longer
+        # occurs (the episode's metadata, near the file's start) would cost a scan to the end at every resync.
+        cached_from, cached_hit = self._searches.get(signature, (None, None))
+        if cached_from is not None and cached_from <= search_from and (cached_hit is None or search_from <= cached_hit):
+            return [] if cached_hit is None else [cached_hit - distance]
+        first = search_from
         while (hit := self.buf.find(signature, search_from)) >= 0:
             start = hit - distance
             if self.buf[start] == opcode and self._fits(start):
+                self._searches[signature] = (first, hit)
                 return [start]
             search_from = hit + 1
+        self._searches[signature] = (first, None)
         return []
 
     def _fits(self, position: int) -> bool:
