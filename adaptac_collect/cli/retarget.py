@@ -14,7 +14,7 @@ from adaptac_collect.cli.common import SessionExtras, add_session_arguments, add
 
 RETARGET_METHODS = ("dexpilot", "vector", "position")
 HAND_SIDES = ("right", "left")
-CONFIG_SECTIONS_TELEOP = ("sim", "recorder", "teleop")
+CONFIG_SECTIONS_TELEOP = ("sim", "recorder", "teleop", "operator_camera")
 CONFIG_SECTIONS_OFFLINE = ("teleop",)
 DEFAULT_OFFLINE_TASK = "retarget"
 
@@ -92,11 +92,25 @@ def cmd_teleop(args) -> int:
 
         sim_config = config_io.from_dict(SimRigConfig, {**(data.get("sim") or {}), "hand_side": config.side}, "sim")
         recorder_config = config_io.from_dict(RecorderConfig, data.get("recorder") or {}, "recorder")
+        from adaptac_collect.devices.real_config import RealSenseConfig
+
+        camera_config = config_io.from_dict(RealSenseConfig, {"name": "operator", **(data.get("operator_camera") or {})},
+                                            "operator_camera")
     except (ConfigError, ValueError, TypeError) as exc:
         return fail(str(exc))
+    from adaptac_collect.session.rgbd_source import RealSenseOperatorVideo, is_rgbd_source, realsense_config_for
+
     source_arg = _parse_source(args.source)
     try:
-        video = _open_video(source_arg)
+        if isinstance(source_arg, str) and is_rgbd_source(source_arg):
+            from adaptac_collect.devices.base import DeviceError
+
+            try:
+                video = RealSenseOperatorVideo(realsense_config_for(source_arg, camera_config))
+            except (DeviceError, ImportError) as exc:
+                return fail(f"--source {source_arg}: {exc}")
+        else:
+            video = _open_video(source_arg)
     except (FileNotFoundError, ValueError) as exc:
         if isinstance(source_arg, int):
             return fail(f"cannot open camera {source_arg}: no camera with that id, or it is in use (Linux: "
@@ -118,7 +132,13 @@ def cmd_teleop(args) -> int:
     stop = threading.Event()  # the end of the video ends the session
     source = TrackedOperatorSource(video, tracker, config.source, base_from_camera=config.wrist_to_arm.base_from_camera,
                                    on_end=stop.set)
-    what = f"camera {source_arg}" if isinstance(source_arg, int) else f"video {source_arg} ({video.fps:g} fps)"
+    rgbd = getattr(video, "provides_depth", False)
+    if rgbd:
+        what = f"RGB-D camera {video.source} ({video.width}x{video.height} at {video.fps:g} fps, depth aligned)"
+    elif isinstance(source_arg, int):
+        what = f"camera {source_arg}"
+    else:
+        what = f"video {source_arg} ({video.fps:g} fps)"
     controllers: list[TeleopController] = []
 
     def build(index: int) -> EpisodeSetup:
@@ -156,7 +176,8 @@ def cmd_teleop(args) -> int:
             keys=extras.keys, taps=extras.taps,
             describe=lambda _setup, path: (f"teleoperating the sim rig from {what} ({config.side} hand, "
                                            f"{config.retarget.mode}); recording {path}"
-                                           + ("" if isinstance(source_arg, int) else " (or to the end of the video)")))
+                                           + ("" if isinstance(source_arg, int) or rgbd and not
+                                              video.config.playback_file else " (or to the end of the video)")))
         runner.run()
     finally:
         extras.close()
@@ -169,11 +190,22 @@ def cmd_teleop(args) -> int:
             setattr(stats, name, getattr(stats, name) + getattr(controller.stats, name))
         for reason, count in controller.stats.held_reasons.items():
             stats.held_reasons[reason] = stats.held_reasons.get(reason, 0) + count
+        for source_name, count in controller.stats.wrist_sources.items():
+            stats.wrist_sources[source_name] = stats.wrist_sources.get(source_name, 0) + count
+        stats.wrist_outliers += controller.stats.wrist_outliers
     print(f"operator: {stats.frames} frames from {what}, {source.late_frames} skipped late; "
           f"{stats.followed_frames + stats.held_frames} retargeted (the newest each control tick): "
           f"{stats.followed_frames} followed, {stats.held_frames} held {dict(sorted(stats.held_reasons.items()))}; "
           f"{stats.commands} commands" + (f"; {source.end_reason}" if source.ended.is_set() and source.end_reason
                                            and source.end_reason != "closed" else ""))
+    if rgbd:
+        from_depth = stats.wrist_sources.get("depth", 0)
+        print(f"wrist position: {from_depth} frames from depth, {stats.depth_fallbacks} without a valid depth at the "
+              f"wrist (fell back to the monocular fit); {stats.wrist_outliers} jumps rejected by the wrist filter")
+        if stats.depth_fallbacks:
+            print(f"warning: no valid depth at the wrist on {stats.depth_fallbacks} frames (holes, glare, out of "
+                  "range): their wrist position is the monocular fit; check the camera's view of the hand",
+                  file=sys.stderr)
     if source.error is not None:
         print(f"warning: the tracker stopped early: {source.error!r}", file=sys.stderr)
     if stats.frames and not stats.followed_frames:
@@ -280,9 +312,12 @@ def register(sub) -> None:
                     "while recording an episode with /operator/hand, /hand/command, /arm/command, /action, "
                     "/retarget/diagnostics, /camera/operator/color and the sim's own streams.")
     teleop.add_argument("--rig", choices=("sim",), default="sim", help="the rig to drive (sim: MuJoCo)")
-    teleop.add_argument("--source", required=True, metavar="VIDEO|CAMERA_ID",
-                        help="a video file (played at its own fps; the recording stops at its end) or a camera id "
-                             "(e.g. 0) for a live camera")
+    teleop.add_argument("--source", required=True, metavar="VIDEO|CAMERA_ID|realsense[:SERIAL]|FILE.bag",
+                        help="a video file (played at its own fps; the recording stops at its end), a camera id "
+                             "(e.g. 0) for a live camera, or an RGB-D RealSense: `realsense` (the only one), "
+                             "`realsense:SERIAL`, or a RealSense recording (.bag/.db3, played in real time); with "
+                             "depth the wrist position comes from the depth at the wrist (operator_camera section: "
+                             "width, height, fps)")
     teleop.add_argument("--hand", choices=HAND_SIDES, help="operator (and robot) hand side (default from config: right)")
     teleop.add_argument("--method", choices=RETARGET_METHODS, default=None,
                         help="retargeting cost (default from config: dexpilot)")

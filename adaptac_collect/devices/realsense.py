@@ -90,8 +90,12 @@ def intrinsics_from_profile(rs, video_profile, depth_scale_m: float) -> CameraIn
 
 
 class RealSenseCamera(Camera):
-    def __init__(self, config: RealSenseConfig):
+    """`playback_any_mode`: play a recording at whatever resolution and rate it holds (the operator's camera file)
+    instead of requiring `config`'s."""
+
+    def __init__(self, config: RealSenseConfig, playback_any_mode: bool = False):
         self.config = config
+        self.playback_any_mode = playback_any_mode
         self.name = config.name
         self._rs = None
         self._pipeline = None
@@ -110,6 +114,7 @@ class RealSenseCamera(Camera):
         self._pending = None  # (frame number, frame set, host ns, depth-colour skew ms) awaiting a better depth
         # depth and colour stamps closer than half a frame period belong to the same exposure
         self._matched_skew_ms = 500.0 / config.fps
+        self.fps = float(config.fps)  # the stream's actual rate once started (a recording's own)
         self.frames = 0
         self.dropped = 0  # frames the camera skipped (gaps in frame numbers)
         self.duplicates = 0
@@ -134,6 +139,22 @@ class RealSenseCamera(Camera):
         if self._profile is None or not self.config.playback_file:
             return None
         return self._profile.get_device().as_playback()
+
+    def pause_playback(self) -> None:
+        """Hold a recording where it is (e.g. opened for its intrinsics long before the first read)."""
+        if self.playback is not None:
+            self.playback.pause()
+
+    def resume_playback(self) -> None:
+        """Go on from where `pause_playback` held it: the frames queued before are dropped (they are old) and the
+        clock mapping starts over (the recording's clock stood still while the process clock ran on)."""
+        if self.playback is None:
+            return
+        with self._cond:  # (the last frame number stays: a frame the playback sends again is a duplicate)
+            self._queue.clear()
+            self._pending = None
+            self._mapper = clock.DeviceClockMapper()
+        self.playback.resume()
 
     @property
     def state(self) -> str:
@@ -197,6 +218,8 @@ class RealSenseCamera(Camera):
             if self.config.enable_depth:
                 self._request_depth_units(self.config.serial or connected[0])
         w, h, fps = self.config.width, self.config.height, self.config.fps
+        if self.config.playback_file and self.playback_any_mode:
+            w = h = fps = 0  # 0: whatever mode the recording holds
         cfg.enable_stream(rs.stream.color, w, h, rs.format.rgb8, fps)
         if self.config.enable_depth:
             cfg.enable_stream(rs.stream.depth, w, h, rs.format.z16, fps)
@@ -217,6 +240,8 @@ class RealSenseCamera(Camera):
                 depth_scale = device.first_depth_sensor().get_depth_scale()  # what the camera actually uses
             color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
             self._intrinsics = intrinsics_from_profile(rs, color_profile, depth_scale)
+            self.fps = float(color_profile.fps())
+            self._matched_skew_ms = 500.0 / self.fps
         except RuntimeError as exc:  # the device vanished right after starting: do not leak a running pipeline
             try:
                 pipeline.stop()

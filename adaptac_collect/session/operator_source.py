@@ -88,8 +88,9 @@ class OperatorCamera(Camera):
 
     @property
     def dropped(self) -> int:
-        """Images lost: buffer overflow plus video frames skipped because the tracker was late for them."""
-        return self._buffer.dropped + self._source.late_frames
+        """Images lost: buffer overflow plus video frames skipped because the tracker was late for them (an RGB-D
+        camera's own drops included)."""
+        return self._buffer.dropped + self._source.late_frames + getattr(self._source.video, "dropped", 0)
 
     def start(self) -> None:
         self._source.start()

@@ -150,9 +150,10 @@ class TeleopController(Controller):
             messages.append((schema.TOPIC_OPERATOR_HAND, codec.operator_hand_message(screened, self.camera_name),
                              frame.host_time_ns, frame.device_time_ns))
             self.stats.frames += 1
-            newest = (screened, reason)
+            wrist = self._filter_wrist(screened) if reason is None else None
+            newest = (screened, reason, wrist)
         if newest is not None:
-            frame, reason = newest
+            frame, reason, wrist = newest
             q = self.retargeter.retarget_frame(frame)  # holds its last output on untracked frames
             diag = self.retargeter.diagnostics
             status = reason or diag.status
@@ -164,14 +165,7 @@ class TeleopController(Controller):
                 self._count_hold(status)
             else:
                 self.stats.followed_frames += 1
-                self._follow_frame, self._follow_ns = frame, now_ns
-                source = frame.wrist_source or "unknown"
-                self.stats.wrist_sources[source] = self.stats.wrist_sources.get(source, 0) + 1
-                self._follow_wrist = None
-                if np.isfinite(frame.wrist_pose_camera).all():
-                    self._follow_wrist = self.wrist_filter(frame.wrist_pose_camera, frame.device_time_ns,
-                                                           frame.wrist_source)
-                    self.stats.wrist_outliers += self._follow_wrist is None
+                self._follow_frame, self._follow_ns, self._follow_wrist = frame, now_ns, wrist
                 if np.isfinite(q).all():
                     self._hand_q = np.minimum(np.maximum(q, self._lower), self._upper)
             if lost:
@@ -195,6 +189,17 @@ class TeleopController(Controller):
         self.stats.commands += 1
         return Command(tcp_target=self._tcp.copy(), hand_q=self._hand_q.copy(), source=COMMAND_SOURCE_TELEOP,
                        extra_messages=messages)
+
+    def _filter_wrist(self, frame: OperatorHandFrame) -> np.ndarray | None:
+        """Every followable frame goes through the wrist filter (its time base is the camera's, frame by frame);
+        -> the filtered wrist pose, None when it has none or the filter rejected it."""
+        source = frame.wrist_source or "unknown"
+        self.stats.wrist_sources[source] = self.stats.wrist_sources.get(source, 0) + 1
+        if not np.isfinite(frame.wrist_pose_camera).all():
+            return None
+        wrist = self.wrist_filter(frame.wrist_pose_camera, frame.device_time_ns, frame.wrist_source)
+        self.stats.wrist_outliers += wrist is None
+        return wrist
 
     def end_record(self) -> dict[str, str]:
         """Into the episode's end record: where the wrist positions came from, and what the filter rejected."""

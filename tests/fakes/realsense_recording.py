@@ -131,9 +131,23 @@ class SyntheticScene:
 def record_synthetic_rgbd(path: Path, frame_numbers, width=64, height=48, fps=30, fx=50.0, serial=SERIAL):
     """Frames are fed at the camera rate: real-time playback replays the recording's own timeline. The scene is
     `SyntheticScene(width, height, fx)` (fx is the colour imager's)."""
+    scene = SyntheticScene(width, height, fx)
+    specs = [synthetic_frame(number, fps) for number in frame_numbers]
+    record_rgbd_frames(path, ((spec.number, spec.timestamp_ms, scene.color_image(spec), scene.depth_image(spec))
+                              for spec in specs), width, height, fps,
+                       color_intrinsics=(scene.color_fx, scene.color_principal),
+                       depth_intrinsics=(scene.depth_fx, scene.depth_principal),
+                       depth_to_color_m=DEPTH_TO_COLOR_TRANSLATION_M, serial=serial)
+    return specs
+
+
+def record_rgbd_frames(path: Path, frames, width: int, height: int, fps: int, color_intrinsics, depth_intrinsics,
+                       depth_to_color_m=(0.0, 0.0, 0.0), serial=SERIAL) -> None:
+    """Write (frame number, timestamp ms, RGB uint8 (H, W, 3), depth mm uint16 (H, W)) frames as a RealSense
+    recording through pyrealsense2's software_device and recorder, fed at `fps` on the wall clock. Intrinsics are
+    (focal length px, (cx, cy)) of each imager; the depth imager sits `depth_to_color_m` from the colour one."""
     import pyrealsense2 as rs
 
-    scene = SyntheticScene(width, height, fx)
     device = rs.software_device()
     depth_sensor = device.add_sensor("Depth")
     color_sensor = device.add_sensor("Color")
@@ -154,14 +168,14 @@ def record_synthetic_rgbd(path: Path, frame_numbers, width=64, height=48, fps=30
         s.intrinsics = intr
         return s
 
-    depth_intrinsics = intrinsics(scene.depth_fx, scene.depth_principal)
-    color_intrinsics = intrinsics(scene.color_fx, scene.color_principal)
-    depth_profile = depth_sensor.add_video_stream(stream(rs.stream.depth, 0, 2, rs.format.z16, depth_intrinsics))
-    color_profile = color_sensor.add_video_stream(stream(rs.stream.color, 1, 3, rs.format.rgb8, color_intrinsics))
+    depth_profile = depth_sensor.add_video_stream(stream(rs.stream.depth, 0, 2, rs.format.z16,
+                                                         intrinsics(*depth_intrinsics)))
+    color_profile = color_sensor.add_video_stream(stream(rs.stream.color, 1, 3, rs.format.rgb8,
+                                                         intrinsics(*color_intrinsics)))
     depth_sensor.add_read_only_option(rs.option.depth_units, 0.001)
     depth_to_color = rs.extrinsics()
     depth_to_color.rotation = [1, 0, 0, 0, 1, 0, 0, 0, 1]  # column-major; the imagers are parallel
-    depth_to_color.translation = list(DEPTH_TO_COLOR_TRANSLATION_M)
+    depth_to_color.translation = list(depth_to_color_m)
     depth_profile.register_extrinsics_to(color_profile, depth_to_color)
     device.register_info(rs.camera_info.serial_number, serial)
     device.register_info(rs.camera_info.name, "adaptac synthetic D400")
@@ -171,32 +185,26 @@ def record_synthetic_rgbd(path: Path, frame_numbers, width=64, height=48, fps=30
     color_sensor.open(color_profile)
     depth_sensor.start(queue)
     color_sensor.start(queue)
-    sent = []
     next_time = time.monotonic()
-    for number in frame_numbers:
-        spec = synthetic_frame(number, fps)
-        depth = scene.depth_image(spec)
-        color = scene.color_image(spec)
+    for number, timestamp_ms, color, depth in frames:
         for sensor, pixels, bpp, profile in (
-            (depth_sensor, depth, 2, depth_profile),
-            (color_sensor, color, 3, color_profile),
+            (depth_sensor, np.ascontiguousarray(depth, np.uint16), 2, depth_profile),
+            (color_sensor, np.ascontiguousarray(color, np.uint8), 3, color_profile),
         ):
             frame = rs.software_video_frame()
             frame.pixels = pixels
             frame.bpp = bpp
             frame.stride = bpp * width
-            frame.timestamp = spec.timestamp_ms
+            frame.timestamp = timestamp_ms
             frame.domain = rs.timestamp_domain.hardware_clock
             frame.frame_number = number
             frame.profile = profile.as_video_stream_profile()
             if sensor is depth_sensor:
                 frame.depth_units = 0.001
             sensor.on_video_frame(frame)
-        sent.append(spec)
         next_time += 1.0 / fps
         time.sleep(max(0.0, next_time - time.monotonic()))
     for sensor in (depth_sensor, color_sensor):
         sensor.stop()
         sensor.close()
     del recorder  # finalises the file
-    return sent
