@@ -79,6 +79,9 @@ def cmd_repair(args) -> int:
     lost = report.lost
     for topic, count in sorted(report.per_topic.items()):
         print(f"  {topic:32s} {count}" + (f"   ({lost[topic]} lost)" if lost and topic in lost else ""))
+    if report.messages_unattributed:
+        print(f"  {report.messages_unattributed} messages dropped: the damaged chunk that defined their channels took "
+              f"the definitions with it")
     if lost is None:
         print("  (the original's summary is cut off or damaged: how many messages it held is unknown)")
     for problem in report.problems:
