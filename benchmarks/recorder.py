@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from adaptac_collect import clock  # noqa: E402
-from adaptac_collect.contract import schema  # noqa: E402
+from adaptac_collect.contract import codec, schema  # noqa: E402
 from adaptac_collect.contract.reader import Episode  # noqa: E402
 from adaptac_collect.contract.summary import summarize  # noqa: E402
 from adaptac_collect.devices.base import (  # noqa: E402
@@ -448,6 +448,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     parser.add_argument("--background-niceness", type=int, default=RecorderConfig.background_niceness,
                         help="niceness of the recorder's encoders and writer (RecorderConfig.background_niceness)")
+    parser.add_argument("--depth-encoding", choices=codec.DEPTH_ENCODINGS, default=RecorderConfig.depth_encoding,
+                        help="how depth is written (RecorderConfig.depth_encoding): raw 16UC1 or 16-bit PNG")
     args = parser.parse_args(argv)
     if not (args.duration > 0 and math.isfinite(args.duration)):
         parser.error("--duration must be a positive number of seconds")
@@ -455,11 +457,14 @@ def main(argv: list[str] | None = None) -> dict:
     machine = (f"machine: {os.cpu_count()} cores, {cpu_model()}, no GPU used; python {platform.python_version()}; "
                f"{time.strftime('%Y-%m-%d %H:%M')}; load average {load:.2f} at start")
     print(machine, flush=True)
+    print(f"depth encoding: {args.depth_encoding}", flush=True)
     config = ReplayConfig(duration_s=args.duration, width=args.width, height=args.height, ring_frames=args.ring)
     with tempfile.TemporaryDirectory() as tmp:
-        recorder_config = dataclasses.replace(RecorderConfig(), background_niceness=args.background_niceness)
+        recorder_config = dataclasses.replace(RecorderConfig(), background_niceness=args.background_niceness,
+                                              depth_encoding=args.depth_encoding)
         results = bench_recorder(config, Path(tmp), recorder_config)
     results["background_niceness"] = args.background_niceness
+    results["depth_encoding"] = args.depth_encoding
     results["machine"] = machine
     print()
     print(format_table(results), flush=True)

@@ -18,32 +18,14 @@ from adaptac_collect.session.record_config import load_record_config
 from adaptac_collect.sim import SimRig, SimRigConfig
 from adaptac_collect.sim.config import DepthNoiseConfig, ObjectSpec
 from adaptac_collect.sim.depth_noise import apply_depth_noise
-from adaptac_collect.sim.scripted_operator import OPEN_HAND_Q
 from adaptac_collect.sim.tasks import PAPER_TASKS, TaskConfig, TaskError, make_task
+from adaptac_collect.sim.tasks.rollout import scripted_rollout
 
-STEP_S = 0.05  # how often the test loop ticks the expert and the check (the recorder ticks faster)
 
 
 def rollout(name: str, seed: int, mode: str = "expert", max_steps: int = 300):
-    """Run task `name` on seed `seed` without a camera: "expert", "nothing" (no command at all) or "open" (the
-    expert's arm motion with the hand held open). -> (outcome, monitor)."""
-    task = make_task(TaskConfig(name=name, max_steps=max_steps))
-    rig = SimRig(task.rig_config(SimRigConfig(camera_enabled=False), seed))
-    try:
-        rig.use_lockstep()
-        monitor, expert = task.monitor(rig), task.expert(rig, seed)
-        t = 0.0
-        while not monitor.done:
-            pose, q = expert.act(t)
-            if mode != "nothing":
-                rig.set_tcp_target(pose)
-                rig.set_hand_target(np.asarray(OPEN_HAND_Q) if mode == "open" else q)
-            rig.advance(STEP_S)
-            t += STEP_S
-            monitor.sample()
-        return monitor.outcome(), monitor
-    finally:
-        rig.close()
+    outcome, monitor, _ = scripted_rollout(TaskConfig(name=name, max_steps=max_steps), seed, mode)
+    return outcome, monitor
 
 
 @pytest.mark.parametrize("name", PAPER_TASKS)
@@ -56,7 +38,7 @@ def test_the_expert_succeeds_and_doing_nothing_or_an_open_hand_fails(name):
     idle, idle_monitor = rollout(name, seed=7, mode="nothing", max_steps=60)
     assert not idle.success and idle.steps == 60 and idle.detail.startswith("failure")
     assert [s for s, _ in idle_monitor.stages] == ["reach"]  # never touched
-    open_hand, _ = rollout(name, seed=7, mode="open", max_steps=100)
+    open_hand, _ = rollout(name, seed=7, mode="open_hand", max_steps=100)
     assert not open_hand.success, open_hand
 
 

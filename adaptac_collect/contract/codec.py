@@ -39,22 +39,73 @@ def decode_color(message) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def encode_depth(depth: np.ndarray, time_ns: int, frame_id: str):
+# Depth encodings a recorder can write (RecorderConfig.depth_encoding). Both are lossless and open unchanged in
+# Foxglove and in Rerun: "raw" is foxglove.RawImage 16UC1 (the MCAP chunk's zstd is its only compression), "png" a
+# 16-bit greyscale PNG in foxglove.CompressedImage (format "png").
+DEPTH_RAW = "raw"
+DEPTH_PNG = "png"
+DEPTH_ENCODINGS = (DEPTH_RAW, DEPTH_PNG)
+DEFAULT_DEPTH_ENCODING = DEPTH_RAW
+# Fast PNG settings, chosen by measurement on sim and synthetic depth (BENCHMARKS.md, "Depth encoding"): the Sub
+# filter predicts each pixel from its left neighbour, Huffman-only deflate codes the residuals without the LZ77 search
+# that makes PNG's default settings ~40 ms per 720p frame.
+PNG_DEPTH_PARAMS = (cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+                    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB)
+
+
+def check_depth_encoding(encoding: str) -> str:
+    if encoding not in DEPTH_ENCODINGS:
+        raise ValueError(f"unknown depth encoding {encoding!r}: use one of {', '.join(DEPTH_ENCODINGS)}")
+    return encoding
+
+
+def encode_depth(depth: np.ndarray, time_ns: int, frame_id: str, encoding: str = DEPTH_RAW):
+    """16-bit depth (native units, the calibration's depth scale) -> a RawImage 16UC1 or a PNG CompressedImage."""
     depth = np.ascontiguousarray(depth, dtype=np.uint16)
+    if depth.ndim != 2:
+        raise ValueError(f"a depth image is (height, width), got shape {depth.shape}")
     height, width = depth.shape
-    message = schema.RawImage(
-        frame_id=frame_id,
-        width=width,
-        height=height,
-        encoding=schema.DEPTH_ENCODING,
-        step=width * 2,
-        data=depth.tobytes(),
-    )
+    if encoding == DEPTH_PNG:
+        ok, buffer = cv2.imencode(".png", depth, list(PNG_DEPTH_PARAMS))
+        if not ok:
+            raise ValueError(f"PNG encoding failed for a depth image of shape {depth.shape}")
+        message = schema.CompressedImage(frame_id=frame_id, data=buffer.tobytes(), format=schema.DEPTH_PNG_FORMAT)
+    else:
+        check_depth_encoding(encoding)
+        message = schema.RawImage(
+            frame_id=frame_id,
+            width=width,
+            height=height,
+            encoding=schema.DEPTH_ENCODING,
+            step=width * 2,
+            data=depth.tobytes(),
+        )
     schema.stamp(message, time_ns)
     return message
 
 
+def is_encoded_depth(message) -> bool:
+    """Whether a depth message is a compressed image (PNG) rather than a RawImage."""
+    return message.DESCRIPTOR.full_name == schema.CompressedImage.DESCRIPTOR.full_name
+
+
+def decode_depth_png(data: bytes) -> np.ndarray:
+    """16-bit greyscale PNG bytes -> (height, width) uint16."""
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DecodeError(f"depth PNG ({len(data)} bytes) does not decode")
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise DecodeError(f"depth PNG holds {image.dtype} {'x'.join(map(str, image.shape))}, expected 16-bit "
+                          f"single-channel")
+    return image
+
+
 def decode_depth(message) -> np.ndarray:
+    """A depth message of either encoding -> (height, width) uint16 (read-only for RawImage: a view of its bytes)."""
+    if is_encoded_depth(message):
+        if message.format.lower() != schema.DEPTH_PNG_FORMAT:
+            raise DecodeError(f"depth image format {message.format!r}, expected {schema.DEPTH_PNG_FORMAT}")
+        return decode_depth_png(message.data)
     if message.encoding != schema.DEPTH_ENCODING:
         raise DecodeError(f"depth encoding {message.encoding!r}, expected {schema.DEPTH_ENCODING}")
     expected = message.height * message.step

@@ -20,7 +20,7 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"  # 1.1: depth may be a 16-bit PNG (foxglove.CompressedImage)
 SCHEMA_MAJOR = 1
 MCAP_PROFILE = "adaptac"
 PROTO_PACKAGE = f"adaptac.v{SCHEMA_MAJOR}"
@@ -72,7 +72,8 @@ ATTACHMENT_HAND_MODEL_MEDIA_TYPE = "application/xml"
 # The action vector layout (25-D): TCP xyz + 6-D rotation (first two columns of R) in the base frame + 16 joints.
 ACTION_LAYOUT = "tcp_xyz(3),tcp_rot6d(6),hand_joints(16)"
 ACTION_DIM = 25
-DEPTH_ENCODING = "16UC1"
+DEPTH_ENCODING = "16UC1"  # foxglove.RawImage depth
+DEPTH_PNG_FORMAT = "png"  # foxglove.CompressedImage depth: 16-bit greyscale PNG, same units as 16UC1
 COLOR_FORMAT = "jpeg"
 
 
@@ -275,14 +276,28 @@ TOPIC_TYPES: dict[str, type] = {
 }
 
 
-def message_type_for_topic(topic: str) -> type:
-    """The message type the contract prescribes for a topic; KeyError for a topic outside the contract."""
+# Camera topics by their last path part -> the message types allowed there, the first one the default.
+_CAMERA_TYPES: dict[str, tuple[type, ...]] = {
+    "color": (CompressedImage,),
+    "depth": (RawImage, CompressedImage),  # 16UC1, or a 16-bit PNG (v1.1)
+    "calibration": (CameraCalibration,),
+}
+
+
+def message_types_for_topic(topic: str) -> tuple[type, ...]:
+    """Every message type the contract allows on a topic (the first is the default); KeyError outside the contract."""
     if topic in TOPIC_TYPES:
-        return TOPIC_TYPES[topic]
+        return (TOPIC_TYPES[topic],)
     if topic.startswith("/camera/"):
         kind = topic.rsplit("/", 1)[-1]
-        return {"color": CompressedImage, "depth": RawImage, "calibration": CameraCalibration}[kind]
+        if kind in _CAMERA_TYPES:
+            return _CAMERA_TYPES[kind]
     raise KeyError(f"topic {topic!r} is not part of the adaptac episode contract v{SCHEMA_VERSION}")
+
+
+def message_type_for_topic(topic: str) -> type:
+    """The default message type of a topic; KeyError for a topic outside the contract."""
+    return message_types_for_topic(topic)[0]
 
 
 def stamp(message, time_ns: int) -> None:

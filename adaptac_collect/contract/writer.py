@@ -84,6 +84,7 @@ class EpisodeWriter:
         self._writer.start(profile=schema.MCAP_PROFILE, library=f"adaptac {__version__}")
         self._schema_ids: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._channel_types: dict[str, str] = {}  # topic -> the message type its channel's schema names
         self._sequence: dict[str, int] = {}
         self._last_flush = time.monotonic()
         self.bytes_written = 0
@@ -108,11 +109,15 @@ class EpisodeWriter:
     def _channel_for(self, topic: str, message) -> int:
         channel = self._channels.get(topic)
         if channel is not None:
+            if type(message).DESCRIPTOR.full_name != self._channel_types[topic]:
+                # a channel has one schema: a depth topic stays RawImage or PNG for the whole episode
+                raise TypeError(f"topic {topic} already carries {self._channel_types[topic]}, not "
+                                f"{type(message).DESCRIPTOR.full_name}")
             return channel
-        expected = schema.message_type_for_topic(topic)
+        allowed = [t.DESCRIPTOR.full_name for t in schema.message_types_for_topic(topic)]
         full_name = type(message).DESCRIPTOR.full_name
-        if full_name != expected.DESCRIPTOR.full_name:
-            raise TypeError(f"topic {topic} carries {expected.DESCRIPTOR.full_name}, not {full_name}")
+        if full_name not in allowed:
+            raise TypeError(f"topic {topic} carries {' or '.join(allowed)}, not {full_name}")
         schema_id = self._schema_ids.get(full_name)
         if schema_id is None:
             schema_id = self._writer.register_schema(
@@ -125,6 +130,7 @@ class EpisodeWriter:
             topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id
         )
         self._channels[topic] = channel
+        self._channel_types[topic] = full_name
         return channel
 
     def write(self, topic: str, message, log_time_ns: int, publish_time_ns: int | None = None) -> int:

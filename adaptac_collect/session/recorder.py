@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -100,6 +101,9 @@ class RecorderConfig:
     read_timeout_s: float = 0.5
     stats_interval_s: float = 1.0
     jpeg_quality: int = codec.DEFAULT_JPEG_QUALITY
+    # Lossless depth on disk: "raw" (foxglove.RawImage 16UC1) or "png" (16-bit PNG in foxglove.CompressedImage,
+    # encoded in the encoder threads); the default is chosen by measurement (BENCHMARKS.md, "Depth encoding").
+    depth_encoding: str = codec.DEFAULT_DEPTH_ENCODING
     control_rate_hz: float = 30.0
     # Encoders and the writer run at this niceness so that on a busy 2-core machine the OS wakes the device loops
     # first: they stamp samples on receipt, so their wake-up latency is the recorded skew.
@@ -112,6 +116,9 @@ class RecorderConfig:
     # default) while the writer runs Python code. A shorter interval bounds that wait, i.e. the stamp skew.
     gil_switch_interval_s: float = 0.0005
     writer: WriterConfig = field(default_factory=WriterConfig)
+
+    def __post_init__(self):
+        codec.check_depth_encoding(self.depth_encoding)
 
 
 @dataclass
@@ -263,17 +270,24 @@ class Recorder:
         color_counters = self._counters(color_topic)
         depth_counters = self._counters(depth_topic, self.devices.cameras[name])
         frame_id = schema.camera_frame(name)
-        _lower_thread_priority(self.config.background_niceness)
-        while True:
-            frame = frames.get()
-            if frame is _STOP:
-                return
-            color = codec.encode_color(frame.color, frame.host_time_ns, frame_id, self.config.jpeg_quality)
-            self._enqueue(color_topic, color, frame.host_time_ns, frame.device_time_ns, color_counters)
-            if frame.depth is not None:
-                depth_counters.received += 1
-                depth = codec.encode_depth(frame.depth, frame.host_time_ns, frame_id)
-                self._enqueue(depth_topic, depth, frame.host_time_ns, frame.device_time_ns, depth_counters)
+        niceness = self.config.background_niceness
+        _lower_thread_priority(niceness)
+        # Depth is encoded on a second thread beside the colour JPEG (OpenCV releases the GIL): a 720p PNG costs about
+        # twice the JPEG, so one thread doing both in turn falls behind 30 Hz on a busy 2-core machine.
+        with ThreadPoolExecutor(1, thread_name_prefix=f"depth-encoder-{name}", initializer=_lower_thread_priority,
+                                initargs=(niceness,)) as depth_encoder:
+            while True:
+                frame = frames.get()
+                if frame is _STOP:
+                    return
+                depth_job = None if frame.depth is None else depth_encoder.submit(
+                    codec.encode_depth, frame.depth, frame.host_time_ns, frame_id, self.config.depth_encoding)
+                color = codec.encode_color(frame.color, frame.host_time_ns, frame_id, self.config.jpeg_quality)
+                self._enqueue(color_topic, color, frame.host_time_ns, frame.device_time_ns, color_counters)
+                if depth_job is not None:
+                    depth_counters.received += 1
+                    self._enqueue(depth_topic, depth_job.result(), frame.host_time_ns, frame.device_time_ns,
+                                  depth_counters)
 
     def _control_loop(self) -> None:
         # The tick sleeps most of the time (a policy plans on its own thread): like the device loops, it asks for

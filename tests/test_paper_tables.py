@@ -1,0 +1,66 @@
+"""benchmarks/paper_tables.py without training: its plan (every table's rows, shared cells once), the tables it
+renders from row results (pooled over seeds, Wilson intervals, the paper's figures beside), and the unseen objects of
+the generalisation table (each a valid scene of its task)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+import paper_tables  # noqa: E402
+
+sys.path.remove(str(REPO / "benchmarks"))
+
+
+def test_the_plan_covers_every_table_and_runs_shared_cells_once():
+    rows = paper_tables.plan(paper_tables.TABLES, seeds=[0, 1], tasks=paper_tables.TASKS)
+    keys = [r.key for r in rows]
+    assert len(keys) == len(set(keys))
+    # main 4 x 3, fusion adds 2 x 3, ffpg adds 2 on flip, generalisation 5 objects x 3 tasks; per seed
+    assert len(rows) == 2 * (12 + 6 + 2 + 15)
+    assert {r.task for r in rows if r.variant == "ours_wo_ffg_w_ofg"} == {"flip"}
+    assert sum(r.unseen is not None for r in rows) == 2 * 15
+
+
+def _result(variant, task, seed, successes, trials=10, ael=200.0, unseen=None):
+    return {"row": {"table": "x", "variant": variant, "task": task, "seed": seed, "unseen": unseen},
+            "successes": successes, "trials": trials, "ael": ael}
+
+
+def test_tables_pool_seeds_and_show_the_paper_beside_ours(tmp_path):
+    results = [_result("ours", "flip", 0, 9, ael=100.0), _result("ours", "flip", 1, 7, ael=140.0),
+               _result("rise", "flip", 0, 4), _result("ours", "flip", 0, 3, trials=4, unseen=0)]
+    markdown = paper_tables.render_markdown(results)
+    main_ours = next(line for line in markdown.splitlines() if line.startswith("| Ours |"))
+    assert "80 % [58-92] (16/20) / 90 %" in main_ours  # two seeds pooled: 16 of 20, Wilson 58-92 %
+    assert "not run / 100 %" in main_ours  # open box never ran
+    ffpg_ours = [line for line in markdown.splitlines() if line.startswith("| Ours |")][2]
+    assert "| 120 | 90 % | 113 |" in ffpg_ours  # the AEL of the pooled trials, the paper's 113 beside
+    generalization = markdown.split("Unseen objects")[1]
+    assert "75 % [30-95] (3/4) / 65 %" in generalization  # only the unseen-object row counts here
+    png = paper_tables.render_png(results, tmp_path / "t.png")
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("task", paper_tables.TASKS)
+def test_every_unseen_object_is_a_valid_scene_of_its_task(task):
+    from adaptac_collect import config_io
+    from adaptac_collect.session.record_config import load_record_config
+    from adaptac_collect.sim import SimRig, SimRigConfig
+    from adaptac_collect.sim.tasks import make_task
+
+    objects = paper_tables.unseen_objects()[task]
+    assert len(objects) == 5
+    names = set()
+    for k, spec in enumerate(objects):
+        config = config_io.from_dict(type(load_record_config(None, [])), {"task": {"name": task, **spec}})
+        sim = make_task(config.task).rig_config(SimRigConfig(camera_enabled=False), 300_000 + k)
+        with SimRig(sim) as rig:
+            task_object = make_task(config.task)
+            assert task_object.goal(rig, task_object.object_state(rig))[0] is False  # the start is no success
+        names.add(str(spec))
+    assert len(names) == 5
