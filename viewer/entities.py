@@ -131,7 +131,9 @@ def plan_entities(topics: dict, cameras: list[str], hand_links: list[str], pads:
         if color in present:
             plan.add(color_entity(camera, operator), "EncodedImage:blob", color)
         if depth in present:
-            plan.add(depth_entity(camera), "DepthImage:buffer", depth)
+            # 16-bit PNG depth passes through as an encoded depth image; raw 16UC1 is decimated into a DepthImage
+            png = getattr(topics[depth], "schema_name", "") == schema.CompressedImage.DESCRIPTOR.full_name
+            plan.add(depth_entity(camera), "EncodedDepthImage:blob" if png else "DepthImage:buffer", depth)
             if not operator:
                 plan.add(pointcloud_entity(camera), "Points3D:positions", depth)
     if schema.TOPIC_ARM_STATE in present:

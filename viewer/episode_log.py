@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +23,7 @@ from viewer import topic_logs
 from viewer.camera_stream import CameraStream
 from viewer.config import ViewConfig
 from viewer.prepare import CameraModel, PreparedEpisode, prepare
+from viewer.read_ahead import read_ahead
 from viewer.scene_log import log_static
 from viewer.scene_log import quat_xyzw as _quat_xyzw
 
@@ -73,22 +75,24 @@ class EpisodeLogger:
     def run(self) -> LogResult:
         started = time.perf_counter()
         log_static(self)
-        streams = {name: CameraStream(self, model) for name, model in self.prepared.cameras.items()}
-        handlers = {}
-        for name, stream in streams.items():
-            handlers[schema.camera_color_topic(name)] = stream.on_color
-            handlers[schema.camera_depth_topic(name)] = stream.on_depth
         raw: dict[str, tuple[list[int], list[bytes]]] = defaultdict(lambda: ([], []))
-        for sample in self.episode.messages(decode=False):
-            handler = handlers.get(sample.topic)
-            if handler is not None:
-                handler(sample.log_time_ns, sample.message)
-            else:
-                times, payloads = raw[sample.topic]
-                times.append(sample.log_time_ns)
-                payloads.append(sample.message)
-        for stream in streams.values():
-            stream.finish()
+        # Three threads share the work: this one (Rerun columns), the reader (decompression) and the pixel worker.
+        with ThreadPoolExecutor(1, thread_name_prefix="viewer-pixels") as pixels:
+            streams = {name: CameraStream(self, model, pixels) for name, model in self.prepared.cameras.items()}
+            handlers = {}
+            for name, stream in streams.items():
+                handlers[schema.camera_color_topic(name)] = stream.on_color
+                handlers[schema.camera_depth_topic(name)] = stream.on_depth
+            for sample in read_ahead(self.episode.messages(decode=False)):
+                handler = handlers.get(sample.topic)
+                if handler is not None:
+                    handler(sample.log_time_ns, sample.message)
+                else:
+                    times, payloads = raw[sample.topic]
+                    times.append(sample.log_time_ns)
+                    payloads.append(sample.message)
+            for stream in streams.values():
+                stream.finish()
         decoded = {topic: (np.asarray(times, dtype=np.int64),
                            [schema.message_type_for_topic(topic).FromString(p) for p in payloads])
                    for topic, (times, payloads) in raw.items()
