@@ -81,6 +81,12 @@ class ExportConfig:
     # recorded task name -> the task string of the LeRobot dataset (language-conditioned policies read it); a task
     # not listed keeps its recorded name
     task_text: dict[str, str] = field(default_factory=dict)
+    # Frames are aligned this many seconds at a time, so memory holds one block's camera messages, not an episode's
+    # (a minute of 720p depth is ~3 GB decoded). Whole seconds: block starts then fall exactly on the fps grid.
+    block_s: int = 10
+    # A later block reads this far back for the newest message before its first frame (a longer gap: re-read from
+    # the window's start, as one pass over the episode would)
+    lookback_s: float = 1.0
     writer: LeRobotWriterConfig = field(default_factory=LeRobotWriterConfig)
 
 
@@ -161,7 +167,7 @@ def episode_frames(episode: Episode, fps: int, config: ExportConfig):
     topics = [color_topic, depth_topic, schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE,
               *action_topics]
     color_key, depth_key = COLOR_KEY.format(camera=camera), DEPTH_KEY.format(camera=camera)
-    for sample in episode.aligned(fps, topics, mode="previous"):
+    for sample in aligned_in_blocks(episode, fps, topics, config.block_s, config.lookback_s):
         m = sample.messages
         if not all(t in m for t in topics):
             continue
@@ -186,6 +192,32 @@ def episode_frames(episode: Episode, fps: int, config: ExportConfig):
         frame = {color_key: color, depth_key: depth, STATE_KEY: state, ACTION_KEY: action, TACTILE_KEY: forces,
                  TACTILE_VALID_KEY: valid}
         yield frame, sample.time_ns
+
+
+def aligned_in_blocks(episode: Episode, fps: int, topics: list[str], block_s: int, lookback_s: float):
+    """Yield exactly ``episode.aligned(fps, topics, mode="previous")``'s samples, aligned one block at a time.
+
+    Block b covers the grid times in [start + b * block_s, start + (b + 1) * block_s): with whole seconds per block
+    and whole frames per second those are the one-pass grid's times to the nanosecond. Block 0 reads from the window's
+    start, as the one pass does; a later block opens the episode from `lookback_s` before its first frame, and where
+    a topic has no message in that look-back it is aligned again from the window's start."""
+    if int(block_s) != block_s or block_s <= 0:
+        raise ExportError(f"block_s must be a whole number of seconds, got {block_s}")
+    start, end = episode.window_ns
+    block_ns, lookback_ns = int(block_s) * 1_000_000_000, int(lookback_s * 1e9)
+    for block_start in range(start, end + 1, block_ns):
+        block_end = min(block_start + block_ns - 1, end)
+        samples = None
+        if block_start > start:
+            read_from = max(start, block_start - lookback_ns)
+            trim = ((read_from - episode.start_ns) / 1e9, (block_end - episode.start_ns) / 1e9 + 1e-3)
+            with Episode(episode.path, trim_s=trim) as part:
+                samples = part.aligned(fps, topics, mode="previous", start_ns=block_start, end_ns=block_end)
+            if any(len(sample.messages) < len(topics) for sample in samples):
+                samples = None  # a gap longer than the look-back
+        if samples is None:
+            samples = episode.aligned(fps, topics, mode="previous", start_ns=block_start, end_ns=block_end)
+        yield from samples
 
 
 def _curated(dataset_root: Path, label: str | None) -> list[CuratedEpisode]:

@@ -25,7 +25,7 @@ pd = pytest.importorskip("pandas")
 from adaptac_collect.cli.main import main  # noqa: E402
 from adaptac_collect.contract import codec, schema  # noqa: E402
 from adaptac_collect.contract.reader import Episode  # noqa: E402
-from policy.lerobot_export import ExportConfig, ExportError, export_lerobot  # noqa: E402
+from policy.lerobot_export import ExportConfig, ExportError, aligned_in_blocks, export_lerobot  # noqa: E402
 from policy.lerobot_format import LeRobotWriterConfig, aggregate_stats, feature_stats  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,7 +71,7 @@ def dataset(tmp_path_factory) -> Path:
 def exported(dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("lerobot_out") / "cube"
     assert main(["export-lerobot", str(dataset), "--out", str(out), "--quiet", "--task-text",
-                 f"pick_cube={TASK_TEXT}"]) == 0
+                 f"pick_cube={TASK_TEXT}"]) == 0  # 2 s episodes: 1 block of the default 10 s
     return out
 
 
@@ -238,13 +238,26 @@ def test_aggregated_statistics_equal_those_of_the_pooled_frames():
     assert merged["count"] == [len(pooled)]
 
 
+@pytest.mark.parametrize("lookback_s", [1.0, 0.05])  # 0.05 s: shorter than a camera period, so blocks re-read
+def test_block_wise_alignment_is_the_one_pass_alignment(dataset, lookback_s):
+    topics = ["/camera/main/color", "/camera/main/depth", schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE,
+              schema.TOPIC_ARM_STATE, schema.TOPIC_ACTION]
+    for trim in (None, TRIM):
+        with Episode(dataset / EPISODES[1][0], trim_s=trim) as episode:
+            one_pass = episode.aligned(FPS, topics, mode="previous")
+            blocks = list(aligned_in_blocks(episode, FPS, topics, block_s=1, lookback_s=lookback_s))
+        assert len(one_pass) > FPS
+        assert [(s.time_ns, {t: m.log_time_ns for t, m in s.messages.items()}) for s in blocks] == \
+            [(s.time_ns, {t: m.log_time_ns for t, m in s.messages.items()}) for s in one_pass]
+
+
 def test_state_and_action_are_the_policys_own(dataset, tmp_path):
     """At the policy's 5 Hz, the exported state and action equal the policy dataset's extraction of the same frames."""
     from policy.data.extract import extract_episode
     from policy.data_config import DataConfig
 
     out = tmp_path / "five_hz"
-    export_lerobot(dataset, out, ExportConfig(fps=5))
+    export_lerobot(dataset, out, ExportConfig(fps=5, block_s=1))  # aligned in 1 s blocks
     frames = _frames(out)
     e = _episodes_table(out)[0]
     arrays, _ = extract_episode(dataset / e["adaptac/source"], DataConfig(rate_hz=5.0))
