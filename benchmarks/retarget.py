@@ -7,7 +7,10 @@ the dex-retargeting `leap_hand_right_dexpilot.yml` settings: wrist `base`, the f
 low-pass alpha 0.2. Errors are measured on what each would command (filtered outputs), with one kinematic model:
 - tip-vector error: mean over frames and the 10 DexPilot vectors of || robot vector - 1.6 x human vector ||;
 - DexPilot cost: the DexPilot objective without its regulariser (pinch projections included), mean over frames.
-Goals: online median <= 0.2 x dex-retargeting's with error no worse; batch >= 2000 frames/s; end to end >= 28 fps.
+Goals: online median <= 0.2 x dex-retargeting's with error no worse; batch >= 2000 frames/s; end to end >= 0.9 x
+MediaPipe alone on the same frames in the same run (the anchor, printed), with as many frames tracked, and >= 28 fps.
+Then the arm target from the video: TCP jitter over a still stretch and time on a workspace limit, without / with the
+wrist filter.
 """
 
 from __future__ import annotations
@@ -108,24 +111,108 @@ def bench_batch(keypoints, repeats: int):
     return qpos, len(keypoints) / best
 
 
+def bench_mediapipe_alone(video: Path, model: Path, max_frames: int | None, num_hands: int = 1):
+    """The anchor: MediaPipe's HandLandmarker (VIDEO mode, the tracker's settings) alone on the video's frames; only
+    `detect_for_video` is timed (frames are decoded outside the timer). -> (fps, frames, frames with a hand)."""
+    import mediapipe as mp
+    from mediapipe.tasks.python import vision
+    from mediapipe.tasks.python.core.base_options import BaseOptions
+
+    from retarget.trackers import VideoSource
+
+    cfg = MediaPipeConfig()
+    options = vision.HandLandmarkerOptions(
+        base_options=BaseOptions(model_asset_path=str(model)), running_mode=vision.RunningMode.VIDEO,
+        num_hands=num_hands, min_hand_detection_confidence=cfg.min_hand_detection_confidence,
+        min_hand_presence_confidence=cfg.min_hand_presence_confidence,
+        min_tracking_confidence=cfg.min_tracking_confidence)
+    elapsed, frames, tracked = 0.0, 0, 0
+    with vision.HandLandmarker.create_from_options(options) as landmarker, VideoSource(video) as source:
+        for frame in source:
+            image = mp.Image(image_format=mp.ImageFormat.SRGB, data=frame.rgb)
+            tic = time.perf_counter()
+            result = landmarker.detect_for_video(image, frame.timestamp_ns // 1_000_000)
+            elapsed += time.perf_counter() - tic
+            frames += 1
+            tracked += bool(result.hand_landmarks)
+            if max_frames and frames >= max_frames:
+                break
+    return frames / elapsed, frames, tracked
+
+
 def bench_end_to_end(video: Path, model: Path, max_frames: int | None):
+    """Teleop's own pipeline, as fast as it goes: the operator source (video decoded ahead on its thread, tracked on
+    another: MediaPipe, handedness check, wrist pose) feeding the retargeter (DexPilot, online, as the controller
+    runs it) frame by frame. -> (fps, frames, tracked, image size)."""
+    from adaptac_collect.devices.base import DeviceDisconnected
+    from adaptac_collect.session.operator_source import TrackedOperatorSource
+    from adaptac_collect.session.teleop_config import OperatorSourceConfig
     from retarget.trackers import MediaPipeHandTracker, VideoSource
 
     retargeter = SeqRetargeter(RetargetConfig())
-    tracked = frames = 0
     config = TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(model)))
-    with MediaPipeHandTracker(config) as tracker, VideoSource(video) as source:
-        tic = time.perf_counter()
-        for frame in source:
-            hand = tracker.track(frame.rgb, frame.timestamp_ns)
+    source_config = OperatorSourceConfig(buffer_frames=10_000, pace_files=False, max_frames=max_frames)
+    video_source = VideoSource(video)
+    size = f"{video_source.width}x{video_source.height}"
+    source = TrackedOperatorSource(video_source, MediaPipeHandTracker(config), source_config)
+    source.camera.close()  # no recording here: the images go nowhere
+    frames = tracked = 0
+    tic = time.perf_counter()
+    source.start()
+    try:
+        while True:
+            try:
+                hand = source.read(5.0)
+            except DeviceDisconnected:
+                break
             retargeter.retarget_frame(hand)
             frames += 1
             tracked += hand.tracked
-            if max_frames and frames >= max_frames:
-                break
         elapsed = time.perf_counter() - tic
-        size = f"{source.width}x{source.height}"
+    finally:
+        source.close()
     return frames / elapsed, frames, tracked, size
+
+
+def bench_arm_target(video: Path, model: Path, still_window_frames: int):
+    """The arm target while teleoperating from the video (monocular: no depth), without and with the wrist filter:
+    TCP target jitter (std about its mean, mm per base axis) over the stillest stretch of the video (the window where
+    the wrist pixel moves least), and the share of ticks the target sits on a workspace limit (within 1 mm)."""
+    from adaptac_collect.session.teleop_config import TeleopConfig
+    from retarget.config import WristFilterConfig
+    from retarget.trackers import MediaPipeHandTracker, VideoSource
+    from retarget.trackers.wrist_filter import WristPoseFilter
+    from retarget.wrist_to_arm import WristToArm
+
+    config = TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(model)))
+    wrists, pixels, stamps, sources = [], [], [], []
+    with MediaPipeHandTracker(config) as tracker, VideoSource(video) as source:
+        for frame in source:
+            hand = tracker.track(frame.rgb, frame.timestamp_ns)
+            wrists.append(hand.wrist_pose_camera if hand.tracked else None)
+            pixels.append(hand.keypoints_2d[0])
+            stamps.append(frame.timestamp_ns)
+            sources.append(hand.wrist_source)
+    pixels = np.array(pixels)
+    motion = [np.ptp(pixels[i:i + still_window_frames], axis=0).max()
+              for i in range(len(pixels) - still_window_frames)]
+    still = int(np.nanargmin(motion))
+    arm_config = TeleopConfig().wrist_to_arm
+    lo, hi = np.array(arm_config.workspace_min), np.array(arm_config.workspace_max)
+    home = np.array([0.35, 0.0, 0.30, 0.7071067811865476, 0.0, 0.7071067811865476, 0.0])  # the sim rig's home
+    rows = {}
+    for name, filter_config in (("unfiltered", WristFilterConfig(enabled=False)), ("filtered", WristFilterConfig())):
+        wrist_filter, arm = WristPoseFilter(filter_config), WristToArm(home, arm_config)
+        arm.engage()
+        tcp = []
+        for wrist, stamp, how in zip(wrists, stamps, sources, strict=True):
+            steady = None if wrist is None else wrist_filter(wrist, stamp, how)
+            tcp.append(arm.update_vector(steady, steady is not None, arm_config.control_dt)[:3])
+        tcp = np.array(tcp)
+        on_limit = np.any((tcp <= lo + 1e-3) | (tcp >= hi - 1e-3), axis=1).mean()
+        jitter = tcp[still:still + still_window_frames].std(axis=0) * 1000.0
+        rows[name] = (jitter, float(on_limit))
+    return rows, still, float(motion[still])
 
 
 def main(argv=None) -> int:
@@ -135,6 +222,9 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="batch timing: best of this many runs")
     parser.add_argument("--e2e-frames", type=int, default=None, help="limit the end-to-end run to N frames")
     parser.add_argument("--skip-e2e", action="store_true", help="skip the tracker end-to-end run")
+    parser.add_argument("--two-hands-anchor", action="store_true", help="also time MediaPipe with num_hands=2")
+    parser.add_argument("--skip-arm", action="store_true", help="skip the arm-target jitter / workspace-limit run")
+    parser.add_argument("--still-window", type=int, default=30, help="frames of the still stretch (default 30)")
     args = parser.parse_args(argv)
     if not args.keypoints.is_file():
         parser.error(f"keypoint file {args.keypoints} not found (pass --keypoints)")
@@ -169,9 +259,28 @@ def main(argv=None) -> int:
         if not (args.video.is_file() and args.model.is_file()):
             print(f"end to end: skipped ({args.video} or {args.model} missing)")
         else:
+            # anchor, ours, anchor again: machine load drifting over the run hits both sides alike
+            anchor = [bench_mediapipe_alone(args.video, args.model, args.e2e_frames)]
             fps, frames, tracked, size = bench_end_to_end(args.video, args.model, args.e2e_frames)
-            print(f"end to end (decode {size} + MediaPipe + DexPilot): {fps:.1f} fps over {frames} frames, "
-                  f"{tracked} tracked (goal >= 28 fps)")  # fmt: skip
+            anchor.append(bench_mediapipe_alone(args.video, args.model, args.e2e_frames))
+            anchor_fps = float(np.mean([a[0] for a in anchor]))
+            rows = [("MediaPipe HandLandmarker alone (1 hand, VIDEO mode; the anchor)", f"{anchor_fps:.1f}",
+                     str(anchor[0][1]), str(anchor[0][2])),
+                    (f"teleop pipeline end to end (decode {size} + track + DexPilot)", f"{fps:.1f}", str(frames),
+                     str(tracked))]
+            if args.two_hands_anchor:
+                two = bench_mediapipe_alone(args.video, args.model, args.e2e_frames, num_hands=2)
+                rows.append(("MediaPipe alone, num_hands=2 (detects every frame)", f"{two[0]:.1f}", str(two[1]),
+                             str(two[2])))
+            _table(("path", "frames/s", "frames", "tracked"), rows)
+            print(f"end to end / MediaPipe alone: {fps / anchor_fps:.2f} (goal >= 0.90, same frames tracked: "
+                  f"{tracked} vs {anchor[0][2]}); {fps:.1f} fps (goal >= 28 fps)")
+    if not args.skip_arm and args.video.is_file() and args.model.is_file():
+        rows, still, motion = bench_arm_target(args.video, args.model, args.still_window)
+        print(f"arm target from the video (monocular depth), stillest {args.still_window} frames from frame {still} "
+              f"(wrist pixel range {motion:.1f} px):")
+        _table(("wrist", "TCP jitter x mm", "y mm", "z mm", "time on a workspace limit"),
+               [(name, *(f"{j:.2f}" for j in jitter), f"{100 * on:.1f} %") for name, (jitter, on) in rows.items()])
     return 0
 
 
