@@ -71,8 +71,8 @@ class LeRobotWriterConfig:
     """File sizes as LeRobot's defaults (utils.py); video settings as its encoder's defaults (video_utils.py)."""
 
     chunks_size: int = 1000  # files per chunk folder
-    data_files_size_in_mb: int = 100
-    video_files_size_in_mb: int = 200
+    data_files_size_in_mb: float = 100  # a new file once the current one has reached this (at an episode's start)
+    video_files_size_in_mb: float = 200
     video_codec: str = "libsvtav1"
     pix_fmt: str = "yuv420p"
     gop: int = 2  # a key frame every 2 frames: random access for training

@@ -114,7 +114,7 @@ def _episodes_table(root: Path) -> list[dict]:
 
 
 def _frames(root: Path) -> dict[str, np.ndarray]:
-    table = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    table = pa.concat_tables([pq.read_table(path) for path in sorted((root / "data").glob("chunk-*/file-*.parquet"))])
     out = {}
     for name in table.column_names:
         column = table.column(name).combine_chunks()
@@ -286,6 +286,34 @@ def test_other_labels_fps_and_codec(dataset, tmp_path):
     assert list(pd.read_parquet(tmp_path / "all/meta/tasks.parquet")["task_index"]) == [0, 1]
 
 
+@pytest.fixture(scope="module")
+def rolled_over(dataset, tmp_path_factory) -> Path:
+    """Every episode in files of its own, one file a chunk: the size limits and chunks of LeRobot's layout."""
+    out = tmp_path_factory.mktemp("lerobot_rolled") / "all"
+    tiny = LeRobotWriterConfig(data_files_size_in_mb=1e-6, video_files_size_in_mb=1e-6, chunks_size=1)
+    export_lerobot(dataset, out, ExportConfig(label=None, writer=tiny))
+    return out
+
+
+def test_files_roll_over_at_their_size_limit_into_new_chunks(rolled_over):
+    episodes = _episodes_table(rolled_over)
+    assert len(episodes) == 3
+    assert [(e["data/chunk_index"], e["data/file_index"]) for e in episodes] == [(0, 0), (1, 0), (2, 0)]
+    for e in episodes:
+        path = rolled_over / f"data/chunk-{e['data/chunk_index']:03d}/file-{e['data/file_index']:03d}.parquet"
+        table = pq.read_table(path)
+        assert table.num_rows == e["length"]
+        assert table.column("index").to_pylist() == list(range(e["dataset_from_index"], e["dataset_to_index"]))
+    key = "videos/observation.images.main/"
+    files = sorted({(e[key + "chunk_index"], e[key + "file_index"]) for e in episodes})
+    assert len(files) >= 2  # the encoder holds a few frames back, so a file's size on disk lags: at least one roll
+    for chunk, file in files:
+        video, _ = _video_frames(rolled_over / f"videos/observation.images.main/chunk-{chunk:03d}/file-{file:03d}.mp4")
+        inside = [e for e in episodes if (e[key + "chunk_index"], e[key + "file_index"]) == (chunk, file)]
+        assert inside[0][key + "from_timestamp"] == 0
+        assert len(video) == round(inside[-1][key + "to_timestamp"] * FPS) == sum(e["length"] for e in inside)
+
+
 def test_no_curated_episodes_or_an_unknown_label_is_a_clear_error(dataset, tmp_path, capsys):
     empty = tmp_path / "unlabelled"
     (empty / "pick").mkdir(parents=True)
@@ -323,10 +351,12 @@ def _lerobot_python() -> str | None:
 
 
 @pytest.mark.slow
-def test_lerobots_own_loader_reads_every_frame(dataset, exported, tmp_path):
+@pytest.mark.parametrize("which", ["exported", "rolled_over"])
+def test_lerobots_own_loader_reads_every_frame(which, request, tmp_path):
     python = _lerobot_python()
     if python is None:
         pytest.skip(f"LeRobot's own loader runs in a separate venv, absent here; create it: {LEROBOT_SETUP}")
+    exported = request.getfixturevalue(which)
     dump = tmp_path / "dump.npz"
     # LeRobot's default video decoder (torchcodec) loads FFmpeg's shared libraries; without them, its PyAV backend
     backend = [] if ctypes.util.find_library("avcodec") else ["pyav"]
@@ -338,14 +368,19 @@ def test_lerobots_own_loader_reads_every_frame(dataset, exported, tmp_path):
     assert meta["video_backend"] == (backend[0] if backend else "torchcodec")
     frames = _frames(exported)
     episodes = _episodes_table(exported)
-    assert meta["num_episodes"] == 2 and meta["lengths"] == [e["length"] for e in episodes]
+    assert meta["num_episodes"] == len(episodes) and meta["lengths"] == [e["length"] for e in episodes]
     assert meta["num_frames"] == len(frames["index"]) and meta["fps"] == FPS
     for key in ("observation.state", "action", "observation.tactile", "observation.tactile_valid", "timestamp",
                 "episode_index", "frame_index"):
         np.testing.assert_array_equal(loaded[key], frames[key], err_msg=key)
-    assert meta["tasks"] == [TASK_TEXT] * meta["num_frames"]
+    tasks = pd.read_parquet(exported / "meta/tasks.parquet")
+    assert meta["tasks"] == [tasks.index[i] for i in frames["task_index"]]
+    if which == "exported":
+        assert meta["tasks"] == [TASK_TEXT] * meta["num_frames"]
     depth = np.stack([__import__("cv2").imdecode(np.frombuffer(b, np.uint8), -1) for b in
                       frames["observation.depth.main"]])
     np.testing.assert_array_equal(loaded["image:observation.depth.main"][..., 0], depth)
-    video, _ = _video_frames(exported / "videos/observation.images.main/chunk-000/file-000.mp4")
+    key = "videos/observation.images.main/"
+    video = np.concatenate([_video_frames(exported / f"videos/observation.images.main/chunk-{c:03d}/file-{f:03d}.mp4")[0]
+                            for c, f in sorted({(e[key + "chunk_index"], e[key + "file_index"]) for e in episodes})])
     assert np.abs(loaded["image:observation.images.main"].astype(int) - video.astype(int)).max() <= 1
