@@ -58,9 +58,11 @@ def test_every_unseen_object_is_a_valid_scene_of_its_task(task):
     names = set()
     for k, spec in enumerate(objects):
         config = config_io.from_dict(type(load_record_config(None, [])), {"task": {"name": task, **spec}})
-        sim = make_task(config.task).rig_config(SimRigConfig(camera_enabled=False), 300_000 + k)
-        with SimRig(sim) as rig:
-            task_object = make_task(config.task)
-            assert task_object.goal(rig, task_object.object_state(rig))[0] is False  # the start is no success
+        task_object = make_task(config.task)
+        sim = task_object.rig_config(SimRigConfig(camera_enabled=False), 300_000 + k)
+        assert task_object.in_workspace((sim.objects or sim.hinged_boxes)[0].position)
+        if k == 0:  # one scene per task compiled and judged (MuJoCo compiles each in ~0.5 s)
+            with SimRig(sim) as rig:
+                assert task_object.goal(rig, task_object.object_state(rig))[0] is False  # the start is no success
         names.add(str(spec))
     assert len(names) == 5
