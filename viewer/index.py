@@ -220,8 +220,9 @@ def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[d
     except EpisodeError as exc:
         row.update(status=_status_for(exc), error=exc.problem + (f" — {exc.fix}" if exc.fix else ""))
         flags = [(row["status"], row["error"], None)]
-        if isinstance(exc, CorruptEpisodeError) and episode is not None:
-            return _damaged_row(path, row, episode.damage_report())
+        damage = _damage_read_leniently(path, episode, row) if isinstance(exc, CorruptEpisodeError) else None
+        if damage is not None and damage.damaged:
+            return _damaged_row(path, row, damage)
     except Exception as exc:  # noqa: BLE001 - a scan must survive any bad file; the reason is stored
         row.update(status="error", error=f"{type(exc).__name__}: {exc}")
         flags = [("error", row["error"], None)]
@@ -229,6 +230,22 @@ def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[d
         if episode is not None:
             episode.close()
     return row, flags
+
+
+def _damage_read_leniently(path: str, episode: Episode | None, row: dict) -> DamageLog | None:
+    """What is lost, from a read in the explicit lenient mode when the strict open already failed (None when even
+    that cannot open the file: no summary, or a damaged episode record)."""
+    if episode is not None:
+        return episode.damage_report()
+    try:
+        with Episode(path, on_damage="skip") as lenient:
+            info = lenient.info
+            row.update(episode_id=info.episode_id, task=info.task, operator=info.operator, rig=info.rig,
+                       hand_side=info.hand_side, start_time_ns=info.start_time_ns, duration_s=lenient.duration_s,
+                       complete=int(lenient.end_record is not None))
+            return lenient.damage_report()
+    except EpisodeError:
+        return None
 
 
 def _damaged_row(path: str, row: dict, damage: DamageLog) -> tuple[dict, list[tuple[str, str, float | None]]]:

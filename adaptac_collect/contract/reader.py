@@ -211,15 +211,21 @@ class Episode:
             raise TruncatedEpisodeError(self.path, "the file has no summary section", REPAIR_FIX.format(path=self.path))
         self._summary = summary
         self.header = self._layout.header
-        try:
-            self.metadata = {m.name: dict(m.metadata) for m in
-                             (integrity.check_metadata(self._read_extent(i.offset, i.length), i)
-                              for i in summary.metadata_indexes)}
-            self._attachments = {a.name: a for a in
-                                 (integrity.check_attachment(self._read_extent(i.offset, i.length), i)
-                                  for i in summary.attachment_indexes)}
-        except StructureDamage as exc:
-            raise self._damaged(f"the MCAP structure is damaged: {exc}") from exc
+        self.damage = DamageLog()
+        self.metadata, self._attachments = {}, {}
+        for indexes, check, into in ((summary.metadata_indexes, integrity.check_metadata, self.metadata),
+                                     (summary.attachment_indexes, integrity.check_attachment, self._attachments)):
+            for index in indexes:
+                try:
+                    record = check(self._read_extent(index.offset, index.length), index)
+                except StructureDamage as exc:
+                    # Skipping damage may do without a damaged calibration, end record or attachment, never without
+                    # the episode record itself.
+                    if self.on_damage == "raise" or index.name == schema.METADATA_EPISODE:
+                        raise self._damaged(f"the MCAP structure is damaged: {exc}") from exc
+                    self.damage.problems.append(f"{exc} (left out)")
+                    continue
+                into[record.name] = dict(record.metadata) if into is self.metadata else record
         if schema.METADATA_EPISODE not in self.metadata:
             raise ForeignFileError(
                 self.path,
@@ -239,7 +245,6 @@ class Episode:
                 f"(reads {schema.SCHEMA_MAJOR}.x)",
                 "install the adaptac version that recorded it",
             )
-        self.damage = DamageLog()
         try:
             integrity.check_summary(summary, self._layout)
         except StructureDamage as exc:
