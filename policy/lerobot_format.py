@@ -256,9 +256,9 @@ class LeRobotWriter:
 
     def _arrow_schema(self):
         pa = self._pa
-        fields = [pa.field(k, self._value_type(self.features[k])) for k in self.value_keys]
         image = pa.struct([("bytes", pa.binary()), ("path", pa.string())])  # datasets.Image()'s storage
-        fields += [pa.field(k, image) for k in self.image_keys]
+        fields = [pa.field(k, image if f["dtype"] == "image" else self._value_type(f))  # in the features' order
+                  for k, f in self.features.items() if f["dtype"] != "video"]
         fields += [pa.field(k, self._value_type(spec)) for k, spec in DEFAULT_FEATURES.items()]
         return pa.schema(fields)
 
@@ -322,6 +322,11 @@ class LeRobotWriter:
         for key in self.image_keys + self.video_keys:
             images = np.stack(episode["images"][key])
             stats[key] = image_stats(images, UINT8_SCALE if images.dtype == np.uint8 else 1.0)
+        frame_index = np.arange(n)
+        for key, values in (("timestamp", frame_index / self.fps), ("frame_index", frame_index),
+                            ("episode_index", np.full(n, index)), ("index", episode["from_index"] + frame_index),
+                            ("task_index", np.full(n, self.tasks[episode["task"]]))):
+            stats[key] = feature_stats(values.reshape(n, 1))  # LeRobot keeps these columns' statistics too
         record = {"episode_index": index, "tasks": [episode["task"]], "length": n,
                   "data/chunk_index": episode["data_file"][0], "data/file_index": episode["data_file"][1],
                   "dataset_from_index": episode["from_index"], "dataset_to_index": episode["from_index"] + n}

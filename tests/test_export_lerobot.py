@@ -224,6 +224,9 @@ def test_statistics_are_lerobots_over_the_exported_frames(exported):
     assert np.shape(stats["observation.images.main"]["mean"]) == (3, 1, 1)  # per channel, in [0, 1]
     assert 0 < np.min(stats["observation.images.main"]["mean"]) <= np.max(stats["observation.images.main"]["max"]) <= 1
     assert np.shape(stats["observation.depth.main"]["mean"]) == (1, 1, 1)  # millimetres
+    # and, as LeRobot's writer, the frame bookkeeping columns
+    assert stats["index"]["max"] == [len(frames["index"]) - 1] and stats["episode_index"]["max"] == [1]
+    assert stats["timestamp"]["min"] == [0] and stats["frame_index"]["count"] == [len(frames["index"])]
     assert np.max(stats["observation.depth.main"]["max"]) > 255
 
 
