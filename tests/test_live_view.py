@@ -1,0 +1,102 @@
+"""The live view (`--view`): a recorder tap that shows the session in Rerun while it records. Checked on a saved
+stream read back with Rerun's own reader: the entities and the layout of `view` for the same episode, the robot hand
+animated, the tactile heatmaps, the forces, the operator keypoints; and a view that cannot keep up drops its own
+copies, never the recording's messages."""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import pytest
+
+pytest.importorskip("rerun", reason="the live view needs rerun-sdk (pip install 'adaptac[viewer]')")
+
+from test_viewer_support import TeleopLikeController, blueprint_origins, rrd_rows, sim_controller  # noqa: E402
+
+from adaptac_collect.contract import schema  # noqa: E402
+from adaptac_collect.contract.reader import Episode  # noqa: E402
+from adaptac_collect.session.recorder import RecorderConfig  # noqa: E402
+from adaptac_collect.session.rigs import build_sim_rig  # noqa: E402
+from adaptac_collect.session.runner import EpisodeSetup, SessionConfig, SessionRunner  # noqa: E402
+from retarget.tactile_layout import PAD_NAMES  # noqa: E402
+from viewer import entities as E  # noqa: E402
+from viewer.live import LiveView, LiveViewConfig  # noqa: E402
+from viewer.view import save_rrd  # noqa: E402
+
+SECONDS = 2.0
+# Live, depth is left out (its point cloud is the costliest part of a view): those are the only differences.
+DEPTH_ONLY = (E.depth_entity("main"), E.pointcloud_entity("main"))
+
+
+def record_with_view(tmp_path, view: LiveView):
+    rig = build_sim_rig()
+    controller = TeleopLikeController(sim_controller())
+    runner = SessionRunner(lambda _index: EpisodeSetup(rig, controller), task="live", operator="tester",
+                           recorder_config=RecorderConfig(), config=SessionConfig(duration_s=SECONDS),
+                           output=tmp_path / "live.mcap", quiet=True, taps=[view])
+    try:
+        return runner.run()[0].path
+    finally:
+        view.close()
+
+
+@pytest.mark.slow
+def test_the_live_view_shows_what_view_shows(tmp_path):
+    saved = tmp_path / "live_rrd"
+    view = LiveView(f"save:{saved}", announce=lambda _line: None)
+    path = record_with_view(tmp_path, view)
+    assert view.error is None and view.dropped == 0
+    live_rrd = saved / "live.rrd"
+    temporal, static, data = rrd_rows(live_rrd)
+    with Episode(path) as episode:
+        counts = {t: i.count for t, i in episode.topics().items()}
+    offline_rrd = tmp_path / "offline.rrd"
+    save_rrd(path, offline_rrd)
+    offline_temporal, _, _ = rrd_rows(offline_rrd)
+
+    def entities(rows, keep=lambda e: True):
+        return {entity for (entity, _column) in rows if keep(entity)}
+
+    not_depth = lambda e: e.strip("/") not in DEPTH_ONLY  # noqa: E731
+    assert entities(temporal) == entities(offline_temporal, not_depth)  # the same entities as `view`
+    live_layout, offline_layout = blueprint_origins(live_rrd), blueprint_origins(offline_rrd)
+    assert live_layout == {o for o in offline_layout if not_depth(o)}  # and the same layout
+    # every hand state sample animates the hand's links; every tactile frame reaches the heatmaps and the force plot
+    rows = collections.Counter({entity: n for (entity, column), n in temporal.items()})
+    hand_links = [e for e in rows if e.startswith(E.HAND + "/") and e.count("/") == E.HAND.count("/") + 1]
+    assert hand_links and all(rows[e] == counts[schema.TOPIC_HAND_STATE] for e in hand_links)
+    for pad in PAD_NAMES:
+        assert temporal[(E.heatmap_entity(pad), "Image:buffer")] == counts[schema.TOPIC_TACTILE]
+    assert temporal[(E.plot_entity("tactile", "net_force"), "Scalars:scalars")] == counts[schema.TOPIC_TACTILE]
+    assert temporal[(E.OPERATOR_SKELETON, "Points3D:positions")] == counts[schema.TOPIC_OPERATOR_HAND]
+    assert temporal[(E.TCP, "Transform3D:translation")] == counts[schema.TOPIC_ARM_STATE]
+    # colour thinned to the view's rate (the recording keeps every frame)
+    shown = temporal[(E.color_entity("main"), "EncodedImage:blob")]
+    expected = SECONDS * LiveViewConfig().camera_rate_hz
+    assert 0.8 * expected <= shown <= expected + 1 < counts["/camera/main/color"]
+
+
+class StalledView(LiveView):
+    """A view whose thread is stuck (a viewer that does not take data): its queue fills up."""
+
+    def _run(self) -> None:
+        while not self._closing:
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        self._closing = True
+        self._thread.join()
+
+
+def test_a_view_that_cannot_keep_up_drops_its_own_copies_only(tmp_path):
+    view = StalledView.__new__(StalledView)
+    view._closing = False
+    LiveView.__init__(view, f"save:{tmp_path / 'never'}", LiveViewConfig(queue_messages=50),
+                      announce=lambda _line: None)
+    path = record_with_view(tmp_path, view)
+    with Episode(path) as episode:
+        assert episode.end_record["total_dropped"] == "0"
+        tactile = episode.topics()[schema.TOPIC_TACTILE].count
+    assert tactile == SECONDS * 100  # lockstep: every tactile frame recorded
+    assert view.dropped > 0 and view.shown == 0
