@@ -32,9 +32,10 @@ REPO = Path(__file__).resolve().parents[1]
 SECONDS = 2.0
 FPS = 15  # the recording's camera rate: the export's default fps
 SIM_SETTINGS = ["sim.image_width=96", "sim.image_height=64", f"sim.camera_hz={FPS}"]
-# (relative path, task) recorded; labels and trims below
+# (relative path, task) recorded; labels and trims below. ep1 records depth as PNG (the contract's v1.1 encoding)
 EPISODES = (("pick/ep0.mcap", "pick_cube"), ("pick/ep1.mcap", "pick_cube"),
             ("box/ep2.mcap", "open_box"))
+PNG_DEPTH = {"pick/ep1.mcap"}
 TRIM = (0.5, 1.5)  # on ep1
 TASK_TEXT = "pick up the cube"  # the dataset's task string for pick_cube
 FLOAT32_RTOL = 1e-6
@@ -44,9 +45,10 @@ LEROBOT_SETUP = ("python3.11 -m venv .venv-lerobot && .venv-lerobot/bin/pip inst
                  "examples/requirements-lerobot.txt (or set ADAPTAC_LEROBOT_PYTHON to a python that has lerobot)")
 
 
-def _record(path: Path, task: str) -> subprocess.Popen:
+def _record(path: Path, task: str, png_depth: bool) -> subprocess.Popen:
     path.parent.mkdir(parents=True, exist_ok=True)
-    sets = [arg for s in SIM_SETTINGS for arg in ("--set", s)]
+    settings = SIM_SETTINGS + (["recorder.depth_encoding=png"] if png_depth else [])
+    sets = [arg for s in settings for arg in ("--set", s)]
     return subprocess.Popen([sys.executable, "-m", "adaptac_collect.cli", "record", "--rig", "sim", "--duration",
                              str(SECONDS), "--task", task, "--output", str(path), "--quiet", *sets], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -56,7 +58,7 @@ def _record(path: Path, task: str) -> subprocess.Popen:
 def dataset(tmp_path_factory) -> Path:
     """ep0 success, ep1 success trimmed to TRIM, ep2 failure (a different task)."""
     root = tmp_path_factory.mktemp("lerobot_source")
-    procs = [_record(root / rel, task) for rel, task in EPISODES]
+    procs = [_record(root / rel, task, rel in PNG_DEPTH) for rel, task in EPISODES]
     for proc in procs:
         output, _ = proc.communicate(timeout=180)
         assert proc.returncode == 0, output.decode()
@@ -192,7 +194,10 @@ def test_state_action_tactile_and_depth_round_trip_against_the_reader(dataset, e
 
         decoded = np.stack([cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED) for b in depth])
         assert decoded.dtype == np.uint16
-        np.testing.assert_array_equal(decoded, np.stack(ref["depth"]))  # lossless
+        np.testing.assert_array_equal(decoded, np.stack(ref["depth"]))  # lossless, from raw or PNG depth
+        with Episode(dataset / e["adaptac/source"]) as episode:
+            depth_schema = episode.topics()["/camera/main/depth"].schema_name
+        assert depth_schema.endswith("CompressedImage" if e["adaptac/source"] in PNG_DEPTH else "RawImage")
 
 
 def test_colour_video_frames_sit_at_their_episodes_timestamps(dataset, exported):
