@@ -189,10 +189,7 @@ def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[d
     episode = None
     try:
         episode = Episode(path)
-        info = episode.info
-        row.update(episode_id=info.episode_id, task=info.task, operator=info.operator, rig=info.rig,
-                   hand_side=info.hand_side, start_time_ns=info.start_time_ns, duration_s=episode.duration_s,
-                   complete=int(episode.end_record is not None))
+        row.update(_episode_columns(episode))
         row[TASK_OUTCOME_KEY] = (episode.end_record or {}).get(TASK_OUTCOME_KEY)
         # Everything checked once, up front (chunks, message indexes, data CRC, counts against the statistics):
         # the analysis below reads only what this pass has shown intact.
@@ -232,6 +229,13 @@ def analyze_file(path: str, quality: QualityConfig = QualityConfig()) -> tuple[d
     return row, flags
 
 
+def _episode_columns(episode: Episode) -> dict:
+    info = episode.info
+    return dict(episode_id=info.episode_id, task=info.task, operator=info.operator, rig=info.rig,
+                hand_side=info.hand_side, start_time_ns=info.start_time_ns, duration_s=episode.duration_s,
+                complete=int(episode.end_record is not None))
+
+
 def _damage_read_leniently(path: str, episode: Episode | None, row: dict) -> DamageLog | None:
     """What is lost, from a read in the explicit lenient mode when the strict open already failed (None when even
     that cannot open the file: no summary, or a damaged episode record)."""
@@ -239,10 +243,7 @@ def _damage_read_leniently(path: str, episode: Episode | None, row: dict) -> Dam
         return episode.damage_report()
     try:
         with Episode(path, on_damage="skip") as lenient:
-            info = lenient.info
-            row.update(episode_id=info.episode_id, task=info.task, operator=info.operator, rig=info.rig,
-                       hand_side=info.hand_side, start_time_ns=info.start_time_ns, duration_s=lenient.duration_s,
-                       complete=int(lenient.end_record is not None))
+            row.update(_episode_columns(lenient))
             return lenient.damage_report()
     except EpisodeError:
         return None
