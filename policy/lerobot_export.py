@@ -23,7 +23,8 @@ action                          float32 (25,)     the commanded TCP + 16 joint t
 
 ``timestamp`` is frame_index / fps, as LeRobot needs it to find video frames; the episode's own timeline is kept in
 meta/episodes: frame time = ``adaptac/start_offset_s`` (seconds from the episode's first message; trims included)
-+ timestamp, and ``adaptac/source`` names the episode file. The task string is the episode's recorded task, or its text from ``--task-text NAME=TEXT``.
++ timestamp, and ``adaptac/source`` names the episode file. The task string is the episode's recorded task, or its
+text from ``--task-text NAME=TEXT``.
 
 The dataset is written into DIR.partial-<pid> and renamed to DIR when complete: a failed export leaves no dataset.
 ``--push-to-hub`` uploads the finished folder with huggingface_hub (``HfApi().upload_folder``) and tags it v3.0,
@@ -44,7 +45,8 @@ from adaptac_collect.contract import codec, schema
 from adaptac_collect.contract.curation import CuratedEpisode, CurationReadError, curated_episodes
 from adaptac_collect.contract.reader import Episode, EpisodeError
 from adaptac_collect.errors import AdaptacError
-from policy.lerobot_format import CODEBASE_VERSION, IMAGE_NAMES, LeRobotWriter, LeRobotWriterConfig
+from policy.lerobot_format import (CODEBASE_VERSION, IMAGE_NAMES, LeRobotWriteError, LeRobotWriter,
+                                   LeRobotWriterConfig)
 from retarget.hand_model import JOINT_NAMES
 from retarget.tactile_layout import FORCE_AXES, NUM_PADS, PAD_NAMES, TAXELS_PER_PAD
 
@@ -257,19 +259,26 @@ def export_lerobot(dataset_root: os.PathLike | str, out: os.PathLike | str, conf
                 camera, record, _ = _episode_topics(episode, config)
                 if fps is None:
                     fps = _default_fps(episode, camera)
+                shape = (episode.info.hand_side, camera, record["width"], record["height"])
                 if writer is None:
                     hand = episode.metadata.get(schema.METADATA_ROBOT, {}).get("hand") or episode.info.hand_side
                     writer = LeRobotWriter(partial, fps, _features(camera, record["width"], record["height"]),
                                            robot_type=hand, config=config.writer)
-                    writer_hand = episode.info.hand_side
-                elif episode.info.hand_side != writer_hand:
-                    raise ExportError(f"{path} is a {episode.info.hand_side} hand episode, the first was "
-                                      f"{writer_hand}; export one hand side per dataset (label or trim accordingly)")
+                    first_shape = shape
+                elif shape != first_shape:
+                    raise ExportError(
+                        f"{path} is a {shape[0]} hand episode seen by camera {shape[1]!r} at {shape[2]}x{shape[3]}, "
+                        f"the first was {first_shape[0]}, {first_shape[1]!r} at {first_shape[2]}x{first_shape[3]}; "
+                        "a LeRobot dataset has one hand, camera and image size (export them apart: --label, "
+                        "--camera, or label the odd ones discard)")
                 writer.start_episode(config.task_text.get(episode.info.task, episode.info.task))
                 first_ns = None
-                for frame, time_ns in episode_frames(episode, fps, config):
-                    first_ns = time_ns if first_ns is None else first_ns
-                    writer.add_frame(frame)
+                try:
+                    for frame, time_ns in episode_frames(episode, fps, config):
+                        first_ns = time_ns if first_ns is None else first_ns
+                        writer.add_frame(frame)
+                except LeRobotWriteError as exc:
+                    raise ExportError(f"{path}: {exc}") from None
                 if first_ns is None:
                     raise ExportError(f"{path}: no frame has every topic (the trim {trim} may leave too little); "
                                       "widen the trim or record with every device")
@@ -314,7 +323,7 @@ def push_to_hub(root: Path, repo_id: str, private: bool = False) -> str:
         api.create_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset", exist_ok=True)
     except Exception as exc:  # network, auth, permissions: all reported, the local dataset stays
         raise ExportError(f"pushing {root} to {repo_id} failed ({type(exc).__name__}: {exc}); the dataset is "
-                          f"complete at {root} — log in with `hf auth login` and retry with huggingface_hub") from None
+                          f"complete at {root}; log in with `hf auth login` and retry") from None
     return f"https://huggingface.co/datasets/{repo_id}"
 
 

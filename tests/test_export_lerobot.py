@@ -348,6 +348,22 @@ def test_no_curated_episodes_or_an_unknown_label_is_a_clear_error(dataset, tmp_p
         export_lerobot(dataset, tmp_path / "taken")
 
 
+def test_an_episode_without_actions_is_named_and_leaves_no_dataset(dataset, tmp_path, capsys):
+    root = tmp_path / "mixed"
+    (root / "pick").mkdir(parents=True)
+    (root / "pick/ep0.mcap").write_bytes((dataset / EPISODES[0][0]).read_bytes())
+    synthetic = root / "pick/synthetic.mcap"  # test patterns: camera, tactile, hand and arm, but no commands
+    assert main(["record", "--rig", "synthetic", "--duration", "0.5", "--output", str(synthetic), "--quiet",
+                 "--set", "synthetic.width=64", "--set", "synthetic.height=48"]) == 0
+    assert main(["index", str(root)]) == 0
+    assert main(["label", "--success", str(root / "pick/ep0.mcap"), str(synthetic)]) == 0
+    capsys.readouterr()
+    assert main(["export-lerobot", str(root), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "synthetic.mcap" in err and "no action messages" in err
+    assert not list(tmp_path.glob("out*"))  # neither the dataset nor its partial folder
+
+
 def _lerobot_python() -> str | None:
     configured = os.environ.get("ADAPTAC_LEROBOT_PYTHON")
     if configured:
@@ -389,6 +405,7 @@ def test_lerobots_own_loader_reads_every_frame(which, request, tmp_path):
                       frames["observation.depth.main"]])
     np.testing.assert_array_equal(loaded["image:observation.depth.main"][..., 0], depth)
     key = "videos/observation.images.main/"
-    video = np.concatenate([_video_frames(exported / f"videos/observation.images.main/chunk-{c:03d}/file-{f:03d}.mp4")[0]
-                            for c, f in sorted({(e[key + "chunk_index"], e[key + "file_index"]) for e in episodes})])
+    files = sorted({(e[key + "chunk_index"], e[key + "file_index"]) for e in episodes})
+    folder = exported / "videos/observation.images.main"
+    video = np.concatenate([_video_frames(folder / f"chunk-{c:03d}/file-{f:03d}.mp4")[0] for c, f in files])
     assert np.abs(loaded["image:observation.images.main"].astype(int) - video.astype(int)).max() <= 1
