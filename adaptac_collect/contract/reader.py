@@ -86,8 +86,9 @@ class AlignedSample:
     skew_ns: dict[str, int]
 
 
-def _check_container(path: Path) -> int:
-    """Tell truncated, corrupt and foreign files apart before the MCAP structure is read; returns the size."""
+def _check_container(path: Path, allow_appended: bool = False) -> tuple[int, str | None]:
+    """Tell truncated, corrupt and foreign files apart before the MCAP structure is read. Returns the size of the
+    MCAP data and, with `allow_appended`, a note on bytes appended after its footer (else they raise)."""
     if not path.exists():
         raise EpisodeError(path, "no such file", "check the path (episodes end in .mcap)")
     if path.is_dir():
@@ -103,15 +104,18 @@ def _check_container(path: Path) -> int:
         tail = end[-len(MCAP_MAGIC):]
         appended = 0 if _is_footer(end) else _bytes_after_footer(f, size)
     if appended:
-        raise CorruptEpisodeError(path, f"{appended} bytes of something else follow the end of the episode (its "
-                                        f"footer ends at byte {size - appended})", REPAIR_FIX.format(path=path))
+        problem = (f"{appended} bytes of something else follow the end of the episode (its footer ends at byte "
+                   f"{size - appended})")
+        if allow_appended:
+            return size - appended, problem
+        raise CorruptEpisodeError(path, problem, REPAIR_FIX.format(path=path))
     if size < 2 * len(MCAP_MAGIC) + integrity.FOOTER_BYTES or tail != MCAP_MAGIC:
         raise TruncatedEpisodeError(
             path,
             "the file ends without the MCAP footer: it is truncated (an interrupted recording or an incomplete copy)",
             REPAIR_FIX.format(path=path),
         )
-    return size
+    return size, None
 
 
 def _is_footer(end: bytes) -> bool:
@@ -188,10 +192,12 @@ class Episode:
             raise ValueError(f"on_damage must be one of {DAMAGE_MODES}, got {on_damage!r}")
         self.path = Path(path)
         self.on_damage = on_damage
-        size = _check_container(self.path)
+        size, appended = _check_container(self.path, allow_appended=on_damage == "skip")
         self._file = open(self.path, "rb")
         try:
             self._open(size)
+            if appended:
+                self.damage.problems.append(appended)
             self.trim_s = trim_s
             self.window_ns = self._window(trim_s)
         except BaseException:
