@@ -338,6 +338,9 @@ def test_no_curated_episodes_or_an_unknown_label_is_a_clear_error(dataset, tmp_p
     assert "invalid choice: 'great'" in capsys.readouterr().err
     assert main(["export-lerobot", str(dataset), "--out", str(tmp_path / "v"), "--task-text", "pick_cube"]) == 1
     assert "--task-text takes NAME=TEXT" in capsys.readouterr().err
+    assert main(["export-lerobot", str(dataset), "--out", str(tmp_path / "u"), "--push-to-hub"]) == 1
+    assert "--push-to-hub needs --repo-id" in capsys.readouterr().err
+    assert not (tmp_path / "u").exists()
     with pytest.raises(ExportError, match="label must be one of"):
         export_lerobot(dataset, tmp_path / "z", ExportConfig(label="great"))
     with pytest.raises(ExportError, match="run `adaptac-collect index"):
