@@ -33,6 +33,7 @@ which ``LeRobotDataset(repo_id)`` resolves; it needs a token (``hf auth login``)
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
@@ -309,13 +310,32 @@ def _relative(path, root: Path) -> str:
         return str(path)
 
 
+def write_dataset_card(root: Path, repo_id: str) -> Path:
+    """The hub's README.md for the dataset, with the metadata LeRobot's cards carry (the LeRobot tag that its dataset
+    visualiser lists, task category robotics, the parquet files as the default config) and meta/info.json."""
+    import yaml
+
+    info = json.loads((root / "meta/info.json").read_text())
+    front = {"tags": ["LeRobot", "adaptac"], "task_categories": ["robotics"],
+             "configs": [{"config_name": "default", "data_files": "data/*/*.parquet"}]}
+    body = (f"# {repo_id}\n\nA [LeRobot](https://github.com/huggingface/lerobot) dataset (format "
+            f"{info['codebase_version']}) exported by adaptac's `adaptac-collect export-lerobot` from curated "
+            f"visuo-tactile episodes: {info['total_episodes']} episodes, {info['total_frames']} frames at "
+            f"{info['fps']} fps.\n\n## Dataset Structure\n\n[meta/info.json](meta/info.json):\n```json\n"
+            f"{json.dumps(info, indent=4)}\n```\n")
+    path = root / "README.md"
+    path.write_text(f"---\n{yaml.safe_dump(front, sort_keys=False)}---\n\n{body}")
+    return path
+
+
 def push_to_hub(root: Path, repo_id: str, private: bool = False) -> str:
-    """Upload an exported dataset to the Hugging Face hub and tag it with the codebase version (what LeRobot's
-    ``push_to_hub`` does). Returns the repository's URL."""
+    """Upload an exported dataset (with a dataset card) to the Hugging Face hub and tag it with the codebase version,
+    as LeRobot's ``push_to_hub`` does. Returns the repository's URL."""
     try:
         from huggingface_hub import HfApi
     except ImportError:
         raise ExportError("pushing to the hub needs huggingface_hub (pip install huggingface_hub)") from None
+    write_dataset_card(root, repo_id)
     api = HfApi()
     try:
         api.create_repo(repo_id=repo_id, repo_type="dataset", private=private, exist_ok=True)
@@ -381,5 +401,5 @@ def register(sub) -> None:
     parser.set_defaults(func=cmd_export_lerobot)
 
 
-__all__ = ["ExportConfig", "ExportError", "ExportReport", "episode_frames", "export_lerobot", "push_to_hub",
-           "register"]
+__all__ = ["ExportConfig", "ExportError", "ExportReport", "aligned_in_blocks", "episode_frames", "export_lerobot",
+           "push_to_hub", "register", "write_dataset_card"]

@@ -25,7 +25,8 @@ pd = pytest.importorskip("pandas")
 from adaptac_collect.cli.main import main  # noqa: E402
 from adaptac_collect.contract import codec, schema  # noqa: E402
 from adaptac_collect.contract.reader import Episode  # noqa: E402
-from policy.lerobot_export import ExportConfig, ExportError, aligned_in_blocks, export_lerobot  # noqa: E402
+from policy.lerobot_export import (ExportConfig, ExportError, aligned_in_blocks, export_lerobot,  # noqa: E402
+                                   write_dataset_card)
 from policy.lerobot_format import LeRobotWriterConfig, aggregate_stats, feature_stats  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -233,6 +234,20 @@ def test_statistics_are_lerobots_over_the_exported_frames(exported):
     assert stats["index"]["max"] == [len(frames["index"]) - 1] and stats["episode_index"]["max"] == [1]
     assert stats["timestamp"]["min"] == [0] and stats["frame_index"]["count"] == [len(frames["index"])]
     assert np.max(stats["observation.depth.main"]["max"]) > 255
+
+
+def test_the_hub_dataset_card_carries_lerobots_metadata(exported, tmp_path):
+    import shutil
+
+    import yaml
+
+    copy = tmp_path / "card"
+    shutil.copytree(exported, copy)
+    text = write_dataset_card(copy, "lab/pick").read_text()
+    front = yaml.safe_load(text.split("---\n")[1])
+    assert "LeRobot" in front["tags"] and front["task_categories"] == ["robotics"]
+    assert front["configs"] == [{"config_name": "default", "data_files": "data/*/*.parquet"}]
+    assert '"codebase_version": "v3.0"' in text and "2 episodes" in text
 
 
 def test_aggregated_statistics_equal_those_of_the_pooled_frames():
