@@ -322,13 +322,15 @@ def build_replay_rig(config: ReplayConfig) -> tuple[Rig, dict[str, int], dict[st
 
 
 # ---- the benchmark -------------------------------------------------------------------------------------------------
-def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: RecorderConfig = RecorderConfig()) -> dict:
+def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: RecorderConfig = RecorderConfig(),
+                   taps: list | None = None) -> dict:
     render0 = time.monotonic()
     rig, expected, rates = build_replay_rig(config)
     render_s = time.monotonic() - render0
     info = new_episode_info("benchmark", "benchmark", rig)
     recorder = Recorder(out_dir / "bench.mcap", info, rig.devices, None, config=recorder_config,
-                        calibration=rig.calibration, robot=rig.robot, static_transforms=rig.static_transforms)
+                        calibration=rig.calibration, robot=rig.robot, static_transforms=rig.static_transforms,
+                        taps=taps)
     # The streams end themselves after their samples; the deadline is only a guard.
     guard_s = config.duration_s + max(30.0, config.duration_s)
     cpu0, wall0 = time.process_time(), time.monotonic()
@@ -450,6 +452,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="niceness of the recorder's encoders and writer (RecorderConfig.background_niceness)")
     parser.add_argument("--depth-encoding", choices=codec.DEPTH_ENCODINGS, default=RecorderConfig.depth_encoding,
                         help="how depth is written (RecorderConfig.depth_encoding): raw 16UC1 or 16-bit PNG")
+    parser.add_argument("--live-view", action="store_true",
+                        help="with the live view on (viewer.live.LiveView, as `record --view`), its stream saved to a "
+                             "temporary .rrd: all of the view's work in the recorder's process, no viewer window")
     args = parser.parse_args(argv)
     if not (args.duration > 0 and math.isfinite(args.duration)):
         parser.error("--duration must be a positive number of seconds")
@@ -462,7 +467,18 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         recorder_config = dataclasses.replace(RecorderConfig(), background_niceness=args.background_niceness,
                                               depth_encoding=args.depth_encoding)
-        results = bench_recorder(config, Path(tmp), recorder_config)
+        view = None
+        if args.live_view:
+            from viewer.live import LiveView
+
+            view = LiveView(f"save:{Path(tmp) / 'view'}", announce=lambda _line: None)
+        results = bench_recorder(config, Path(tmp), recorder_config, taps=[view] if view else None)
+        if view is not None:
+            view.close()
+            results["live_view"] = {"shown": view.shown, "dropped": view.dropped, "thinned": view.thinned,
+                                    "error": repr(view.error) if view.error else ""}
+            print(f"live view on: {view.shown} messages shown, {view.dropped} dropped by the view (its own copies), "
+                  f"{view.thinned} camera images thinned", flush=True)
     results["background_niceness"] = args.background_niceness
     results["depth_encoding"] = args.depth_encoding
     results["machine"] = machine
