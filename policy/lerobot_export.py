@@ -170,11 +170,15 @@ def episode_frames(episode: Episode, fps: int, config: ExportConfig):
     topics = [color_topic, depth_topic, schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE,
               *action_topics]
     color_key, depth_key = COLOR_KEY.format(camera=camera), DEPTH_KEY.format(camera=camera)
+    started = False
     for sample in aligned_in_blocks(episode, fps, topics, config.block_s, config.lookback_s):
         m = sample.messages
-        if not all(t in m for t in topics):
-            continue
         seconds = (sample.time_ns - episode.start_ns) / 1e9
+        if not all(t in m for t in topics):
+            if started:  # cannot happen with "previous" alignment; a gap would shift every later timestamp
+                raise ExportError(f"{episode.path}: topics {sorted(set(topics) - set(m))} vanish at {seconds:.3f} s")
+            continue
+        started = True
         try:
             action_base = _action_base(m, action_topics, JOINT_NAMES)
             hand_q = codec.joints_from_message(m[schema.TOPIC_HAND_STATE].message, JOINT_NAMES)
@@ -185,8 +189,8 @@ def episode_frames(episode: Episode, fps: int, config: ExportConfig):
         except (codec.DecodeError, ValueError) as exc:
             raise ExportError(f"{episode.path}: the frame at {seconds:.3f} s does not decode ({exc}); repair the "
                               "episode or trim it in the viewer") from None
-        state_base = with_poses(np.concatenate([np.zeros(9), hand_q]), base_from_tcp)  # the action's layout
-        state = with_poses(state_base, camera_from_base @ base_from_tcp)
+        # the action's layout (TCP xyz + 6-D rotation + joints) with the measured values, in the camera frame
+        state = with_poses(np.concatenate([np.zeros(9), hand_q]), camera_from_base @ base_from_tcp)
         action = actions_to_camera(action_base, base_from_camera)
         for name, value in (("state", state), ("action", action)):
             if not np.isfinite(value).all():
