@@ -67,6 +67,21 @@ def reads_exactly_or_reports(path: Path, original: list[tuple], trim_s=(0.3, 0.7
     return count is None
 
 
+def skips_with_an_exact_count(path: Path, original: list[tuple]) -> None:
+    """The explicit lenient mode returns original messages only, and counts exactly, per topic, what it left out."""
+    try:
+        with Episode(path, on_damage="skip") as episode:
+            got = [(s.topic, s.log_time_ns, s.publish_time_ns, s.message) for s in episode.messages(decode=False)]
+            damage = episode.damage
+    except EpisodeError:
+        return  # not even the summary can be trusted: nothing is read
+    assert not Counter(got) - Counter(original), "skip mode returned messages the original does not hold"
+    missing = Counter(m[0] for m in (Counter(original) - Counter(got)).elements())
+    assert damage.lost == dict(missing), "skip mode left messages out without counting them"
+    if missing:
+        assert damage.damaged and f"{sum(missing.values())} of {len(original)} messages lost" in damage.describe()
+
+
 def read_all_topic(path, topic):
     with Episode(path) as episode:
         return [(s.topic, s.log_time_ns, s.publish_time_ns, s.message) for s in episode.messages(topic, decode=False)]
@@ -216,6 +231,7 @@ def test_every_damaged_copy_is_reported_and_repair_handles_every_shape(sim_episo
     for name, (path, hit) in copies_on_disk.items():
         # 1. every read returns the original or raises; every one of these shapes is reported by some read
         assert reads_exactly_or_reports(path, original), name
+        skips_with_an_exact_count(path, original)
         # 2. the index records it as damaged, never ok
         row, flags = analyze_file(str(path))
         assert row["status"] != "ok" and flags[0][0] == row["status"], name
@@ -351,6 +367,7 @@ def test_random_damage_reads_exactly_or_reports(small_episode, tmp_path_factory,
     damaged.write_bytes(data)
     changed = data != path.read_bytes()
     reported = reads_exactly_or_reports(damaged, original)
+    skips_with_an_exact_count(damaged, original)
     touched_records = any(not (end <= lo or start >= hi) for start, end, _ in extents for lo, hi in hits)
     if changed and touched_records:
         assert reported, "damage inside a chunk passed every read and verify()"
