@@ -214,6 +214,19 @@ def test_corrupt_model_is_a_clear_error(tmp_path):
         MediaPipeHandTracker(TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(bad))))
 
 
+HAMER_ABSENT = ("HaMeR (optional tracker backend) is not installed: pip install 'adaptac[hamer]' plus "
+                "github.com/geopavlakos/hamer with its checkpoints (README, Teleoperation: HaMeR)")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("hamer") is None, reason=HAMER_ABSENT)
+def test_hamer_backend_tracks_the_shared_video(frames):
+    with make_tracker(tracker_config(backend="hamer")) as tracker:
+        assert isinstance(tracker, HamerHandTracker)
+        out = tracker.track(frames[0].rgb, 0)
+    assert out.tracked and out.handedness == "right"
+    assert out.keypoints_3d.shape == (21, 3) and np.isfinite(out.wrist_pose_camera).all()
+
+
 @pytest.mark.skipif(importlib.util.find_spec("hamer") is not None, reason="HaMeR is installed here")
 def test_hamer_backend_names_its_extra_when_missing():
     with pytest.raises(ImportError, match=r"`hamer` extra"):
