@@ -22,8 +22,9 @@ PNG bytes in the data parquet (lossless: the way to carry 16-bit depth, which Le
 8-bit RGB); anything else: numeric arrays of that shape (fixed-size lists in parquet). Timestamps are frame_index/fps:
 LeRobot finds a frame in a video at from_timestamp + timestamp, within a tolerance of 1e-4 s.
 
-Image statistics follow LeRobot: per channel, shape (C, 1, 1); uint8 images in [0, 1] (what its loader returns),
-16-bit images in their own units (its loader returns them unscaled). Dataset statistics aggregate the episodes'
+Image statistics follow LeRobot: per channel, shape (C, 1, 1), over n ** 0.75 evenly spaced frames of an episode
+(at least 100) strided to ~150 pixels a side; uint8 images in [0, 1] (what its loader returns), 16-bit images in
+their own units (its loader returns them unscaled). Dataset statistics aggregate the episodes'
 the way LeRobot's ``aggregate_stats`` does (count-weighted means, pooled variance, count-weighted quantiles).
 """
 
@@ -82,6 +83,10 @@ class LeRobotWriterConfig:
     png_compress_level: int = 1  # image features (depth): fast, still lossless
     row_group_frames: int = 256  # frames per parquet row group (bounds memory on long episodes)
     stats_image_size: int = 150  # images are strided to at most about this many pixels a side for their statistics
+    # Image statistics use n ** 0.75 evenly spaced frames of an episode (at least 100, at most 10000), as LeRobot's
+    stats_min_frames: int = 100
+    stats_max_frames: int = 10_000
+    stats_frames_power: float = 0.75
 
     def __post_init__(self):
         if self.video_codec not in VIDEO_CODECS:
@@ -319,8 +324,9 @@ class LeRobotWriter:
         index = len(self.episodes)
         n = episode["frames"]
         stats = {key: feature_stats(np.stack(episode["values"][key])) for key in self.value_keys}
+        sampled = self._stats_frame_indices(n)
         for key in self.image_keys + self.video_keys:
-            images = np.stack(episode["images"][key])
+            images = np.stack([episode["images"][key][i] for i in sampled])
             stats[key] = image_stats(images, UINT8_SCALE if images.dtype == np.uint8 else 1.0)
         frame_index = np.arange(n)
         for key, values in (("timestamp", frame_index / self.fps), ("frame_index", frame_index),
@@ -402,6 +408,11 @@ class LeRobotWriter:
         if not ok:
             raise LeRobotWriteError(f"PNG encoding failed for an image of shape {image.shape}")
         return buffer.tobytes()
+
+    def _stats_frame_indices(self, n: int) -> np.ndarray:
+        c = self.config
+        count = max(min(c.stats_min_frames, n), min(int(n ** c.stats_frames_power), c.stats_max_frames))
+        return np.unique(np.round(np.linspace(0, n - 1, count)).astype(int))
 
     def _stats_thumbnail(self, image: np.ndarray) -> np.ndarray:
         stride = max(1, max(image.shape[:2]) // self.config.stats_image_size)

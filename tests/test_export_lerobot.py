@@ -27,7 +27,7 @@ from adaptac_collect.contract import codec, schema  # noqa: E402
 from adaptac_collect.contract.reader import Episode  # noqa: E402
 from policy.lerobot_export import (ExportConfig, ExportError, aligned_in_blocks, export_lerobot,  # noqa: E402
                                    write_dataset_card)
-from policy.lerobot_format import LeRobotWriterConfig, aggregate_stats, feature_stats  # noqa: E402
+from policy.lerobot_format import LeRobotWriter, LeRobotWriterConfig, aggregate_stats, feature_stats  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SECONDS = 2.0
@@ -228,6 +228,7 @@ def test_statistics_are_lerobots_over_the_exported_frames(exported):
         np.testing.assert_allclose(stats[key]["max"], values.max(0), rtol=1e-6)
         assert {"q01", "q10", "q50", "q90", "q99"} <= set(stats[key])
     assert np.shape(stats["observation.images.main"]["mean"]) == (3, 1, 1)  # per channel, in [0, 1]
+    assert stats["observation.images.main"]["count"] == [len(frames["index"])]  # episodes < 100 frames: all of them
     assert 0 < np.min(stats["observation.images.main"]["mean"]) <= np.max(stats["observation.images.main"]["max"]) <= 1
     assert np.shape(stats["observation.depth.main"]["mean"]) == (1, 1, 1)  # millimetres
     # and, as LeRobot's writer, the frame bookkeeping columns
@@ -248,6 +249,14 @@ def test_the_hub_dataset_card_carries_lerobots_metadata(exported, tmp_path):
     assert "LeRobot" in front["tags"] and front["task_categories"] == ["robotics"]
     assert front["configs"] == [{"config_name": "default", "data_files": "data/*/*.parquet"}]
     assert '"codebase_version": "v3.0"' in text and "2 episodes" in text
+
+
+def test_image_statistics_sample_frames_as_lerobot_does(tmp_path):
+    writer = LeRobotWriter(tmp_path / "w", 30, {"x": {"dtype": "float32", "shape": [1], "names": None}})
+    # LeRobot's estimate_num_samples: all frames up to 100, then n ** 0.75 (177 of 1000), evenly spaced
+    assert [len(writer._stats_frame_indices(n)) for n in (1, 29, 100, 500, 1000, 20000)] == [1, 29, 100, 105, 177,
+                                                                                             1681]
+    assert writer._stats_frame_indices(1000)[[0, -1]].tolist() == [0, 999]
 
 
 def test_aggregated_statistics_equal_those_of_the_pooled_frames():
