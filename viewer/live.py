@@ -133,6 +133,13 @@ class LiveView:
 
     @classmethod
     def open(cls, mode: str) -> LiveView:
+        """For `--view`: a native viewer needs the `rerun` executable and a display, checked before recording."""
+        from adaptac_collect.errors import UsageError
+        from viewer.view import has_display, rerun_executable
+
+        if mode == "native" and (rerun_executable() is None or not has_display()):
+            raise UsageError("--view needs the Rerun viewer (pip install rerun-sdk) and a display (DISPLAY / "
+                             "WAYLAND_DISPLAY unset here); over SSH use --view web and open the printed address")
         return cls(mode)
 
     # ---- the tap (called on the recorder's writer thread: never blocks) -----------------------------------------
