@@ -2,13 +2,14 @@
 
     python benchmarks/viewer.py                       # records a 60 s sim episode first (about 70 s)
     python benchmarks/viewer.py --episode EP.mcap     # reuse an episode
-    python benchmarks/viewer.py --repeats 5
+    python benchmarks/viewer.py --depth-encoding png  # record the episode with 16-bit PNG depth
+    python benchmarks/viewer.py --compare-tree DIR    # also time `view` from another checkout (before/after)
 
-Goals (issue 4): `adaptac-collect view EP --save out.rrd` within 5 s on this 2-core machine, and no slower than twice
-`rerun mcap convert EP -o out.rrd`. Runs alternate between the tools so that background load hits both alike; the
-table shows medians. Our .rrd holds more than the convert's (point cloud, hand model animated by forward kinematics,
-tactile heatmaps and force arrows, plots); `--full-depth` also logs every depth frame at full resolution, as convert
-does.
+Goal (issue 14): `adaptac-collect view EP --save out.rrd` no slower than twice `rerun mcap convert EP -o out.rrd`,
+wall time of whole processes, on a 2-core machine. Runs alternate between the tools so that background load hits all
+alike; the table shows medians. Our .rrd holds more than the convert's (point cloud, hand model animated by forward
+kinematics, tactile heatmaps and force arrows, plots); `--full-depth` also logs every depth frame at full resolution,
+as convert does.
 """
 
 from __future__ import annotations
@@ -37,19 +38,20 @@ def rerun_cli() -> str:
     return str(local)
 
 
-def record_episode(path: Path, seconds: float) -> Path:
-    print(f"recording a {seconds:g} s sim episode to {path} ...", flush=True)
+def record_episode(path: Path, seconds: float, depth_encoding: str) -> Path:
+    print(f"recording a {seconds:g} s sim episode ({depth_encoding} depth) to {path} ...", flush=True)
     subprocess.run([sys.executable, "-m", "adaptac_collect.cli", "record", "--rig", "sim", "--duration",
-                    str(seconds), "--output", str(path), "--quiet"], check=True, capture_output=True,
+                    str(seconds), "--output", str(path), "--quiet", "--set",
+                    f"recorder.depth_encoding={depth_encoding}"], check=True, capture_output=True,
                    env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
     return path
 
 
-def timed(command: list[str]) -> tuple[float, float]:
+def timed(command: list[str], env: dict | None = None, cwd: Path | None = None) -> tuple[float, float]:
     """-> (wall s, CPU s of the child: user + system, all its threads)."""
     before = os.times()
     start = time.perf_counter()
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    result = subprocess.run(command, capture_output=True, text=True, check=False, env=env, cwd=cwd)
     wall = time.perf_counter() - start
     after = os.times()
     if result.returncode != 0:
@@ -76,12 +78,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episode", type=Path, help="an existing episode (default: record a sim one)")
     parser.add_argument("--seconds", type=float, default=60.0, help="length of the recorded sim episode")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--depth-encoding", choices=("raw", "png"), default="raw",
+                        help="depth encoding of the recorded sim episode (RecorderConfig.depth_encoding)")
+    parser.add_argument("--compare-tree", type=Path,
+                        help="another adaptac checkout (e.g. `git worktree add /tmp/before HEAD~3`) whose `view` is "
+                             "timed in the same alternation: before/after in one run")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        episode = args.episode or record_episode(tmp / "bench.mcap", args.seconds)
+        episode = (args.episode or record_episode(tmp / "bench.mcap", args.seconds, args.depth_encoding)).resolve()
         from adaptac_collect.contract.reader import Episode
 
         with Episode(episode) as opened:
@@ -92,7 +99,7 @@ def main() -> None:
         adaptac = [sys.executable, "-m", "adaptac_collect.cli", "view", str(episode), "--untrimmed", "--save"]
         runs: dict[str, list[tuple[float, float]]] = {}
         outputs = {"convert": tmp / "convert.rrd", "view": tmp / "view.rrd", "view --full-depth": tmp / "full.rrd",
-                   "view (in-process)": tmp / "inproc.rrd"}
+                   "view (in-process)": tmp / "inproc.rrd", "view (--compare-tree)": tmp / "before.rrd"}
         for _ in range(args.repeats):
             runs.setdefault("convert", []).append(timed([rerun, "mcap", "convert", str(episode), "-o",
                                                          str(outputs["convert"])]))
@@ -100,6 +107,10 @@ def main() -> None:
             runs.setdefault("view --full-depth", []).append(timed([*adaptac, str(outputs["view --full-depth"]),
                                                                    "--full-depth"]))
             runs.setdefault("view (in-process)", []).append(in_process(episode, outputs["view (in-process)"], False))
+            if args.compare_tree is not None:
+                tree = args.compare_tree.resolve()  # run from it: `python -m` puts the working folder first
+                runs.setdefault("view (--compare-tree)", []).append(timed(
+                    [*adaptac, str(outputs["view (--compare-tree)"])], {**os.environ, "PYTHONPATH": str(tree)}, tree))
         load_after = os.getloadavg()[0]
         median = {name: (statistics.median(w for w, _ in r), statistics.median(c for _, c in r))
                   for name, r in runs.items()}
@@ -117,7 +128,7 @@ def main() -> None:
             print(f"{name:22s} {wall:8.2f} {cpu:7.2f} {wall / convert_wall:10.2f} "
                   f"{outputs[name].stat().st_size / 1e6:8.1f}  {walls}")
         print()
-        for name in ("view", "view (in-process)"):
+        for name in [n for n in ("view", "view (in-process)", "view (--compare-tree)") if n in median]:
             wall = median[name][0]
             print(f"goal: {name} <= {GOAL_SECONDS:g} s: {wall:.2f} s {'PASS' if wall <= GOAL_SECONDS else 'FAIL'}; "
                   f"<= {GOAL_RATIO_TO_CONVERT:g} x convert: {wall / convert_wall:.2f} x "

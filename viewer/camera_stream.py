@@ -30,7 +30,6 @@ JPEG_REDUCED_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2
 MEDIA_TYPES = {"jpeg": "image/jpeg", "jpg": "image/jpeg", "png": "image/png"}
 _BLOB_TYPE = rr.components.BlobBatch._ARROW_DATATYPE  # list<uint8>: EncodedImage / EncodedDepthImage blobs
 _BUFFER_TYPE = rr.components.ImageBufferBatch._ARROW_DATATYPE  # list<uint8>: image buffers
-_POSITIONS_TYPE = rr.components.Position3DBatch._ARROW_DATATYPE  # fixed_size_list<float32>[3]
 
 
 def _pack_rgba(rgb: np.ndarray, bgr: bool = False) -> np.ndarray:
@@ -120,44 +119,64 @@ class CameraStream:
         want_cloud = self.with_cloud and t >= self.next_cloud_ns
         if not (want_view or want_cloud):
             return
-        message = (schema.CompressedImage if self.depth_encoded else schema.RawImage).FromString(raw)
-        if want_view:
-            self._log_depth_format(message)
-            self.depth_times.append(t)
-            self.depth_items.append(message.data if self.depth_encoded else self._run(self._depth_view, message))
-            if len(self.depth_times) >= cfg.image_batch_frames:
-                self.flush_depth()
+        color = None
         if want_cloud:
             self.next_cloud_ns += self.cloud_period_ns
             if self.next_cloud_ns <= t:  # a gap in the stream: restart the grid here
                 self.next_cloud_ns = t + self.cloud_period_ns
-            color = None
             if self.last_color is not None and abs(self.last_color[0] - t) <= cfg.color_depth_match_s * 1e9:
                 color = self.last_color[1]
-            self.cloud_times.append(t)
-            self.cloud_jobs.append(self._run(self._cloud, message, color))
-            if len(self.cloud_times) >= cfg.image_batch_frames:
-                self.flush_cloud()
-
-    def _log_depth_format(self, message) -> None:
-        if self.depth_format_logged:
+        if self.depth_encoded:  # a small PNG: parsed here, its blob goes to the view as it is
+            message = schema.CompressedImage.FromString(raw)
+            if want_view:
+                self._log_encoded_depth_format(message)
+                self._add_view(t, message.data)
+            if want_cloud:
+                self._add_cloud(t, self._run(self._cloud, message, color))
             return
-        meter, colormap = 1.0 / self.model.depth_scale_m, "Turbo"
-        if self.depth_encoded:
-            self.logger.rec.log(self.depth_path, rr.EncodedDepthImage.from_fields(
-                media_type=MEDIA_TYPES.get(message.format.lower(), "image/png"), meter=meter, colormap=colormap),
-                static=True)
-        else:
-            s = self.logger.config.depth_image_stride
-            width, height = len(range(0, message.width, s)), len(range(0, message.height, s))
-            fmt = rr.components.ImageFormat(width=width, height=height, channel_datatype="U16")
-            self.logger.rec.log(self.depth_path, rr.DepthImage.from_fields(format=fmt, meter=meter,
-                                                                           colormap=colormap), static=True)
-        self.depth_format_logged = True
+        # raw 16UC1: parsing (a 0.6-2 MB copy), decoding and decimating all happen on the worker, once per frame
+        job = self._run(self._raw_depth, raw, want_view, want_cloud, color)
+        if want_view:
+            self._add_view(t, job)
+        if want_cloud:
+            self._add_cloud(t, job)
 
-    def _depth_view(self, message) -> np.ndarray:
-        s = self.logger.config.depth_image_stride
-        return np.ascontiguousarray(codec.decode_depth(message)[::s, ::s])
+    def _add_view(self, t: int, item) -> None:
+        self.depth_times.append(t)
+        self.depth_items.append(item)
+        if len(self.depth_times) >= 2 * self.logger.config.image_batch_frames:
+            self.flush_depth(self.logger.config.image_batch_frames)  # the newest batch stays with the worker
+
+    def _add_cloud(self, t: int, job) -> None:
+        self.cloud_times.append(t)
+        self.cloud_jobs.append(job)
+        if len(self.cloud_times) >= 2 * self.logger.config.image_batch_frames:
+            self.flush_cloud(self.logger.config.image_batch_frames)
+
+    def _log_encoded_depth_format(self, message) -> None:
+        if not self.depth_format_logged:
+            self.logger.rec.log(self.depth_path, rr.EncodedDepthImage.from_fields(
+                media_type=MEDIA_TYPES.get(message.format.lower(), "image/png"), meter=1.0 / self.model.depth_scale_m,
+                colormap="Turbo"), static=True)
+            self.depth_format_logged = True
+
+    def _log_raw_depth_format(self, view: np.ndarray) -> None:
+        if not self.depth_format_logged:
+            fmt = rr.components.ImageFormat(width=view.shape[1], height=view.shape[0], channel_datatype="U16")
+            self.logger.rec.log(self.depth_path, rr.DepthImage.from_fields(
+                format=fmt, meter=1.0 / self.model.depth_scale_m, colormap="Turbo"), static=True)
+            self.depth_format_logged = True
+
+    def _raw_depth(self, raw: bytes, want_view: bool, want_cloud: bool, color: bytes | None):
+        """Worker thread: -> (the decimated view or None, the point cloud or None) of one RawImage."""
+        message = schema.RawImage.FromString(raw)
+        view = cloud = None
+        if want_view:
+            s = self.logger.config.depth_image_stride
+            view = np.ascontiguousarray(codec.decode_depth(message)[::s, ::s])
+        if want_cloud:
+            cloud = self._cloud(message, color)
+        return view, cloud
 
     def _cloud(self, message, color: bytes | None) -> tuple[np.ndarray, np.ndarray]:
         """Worker thread: the depth frame back-projected (every `pointcloud_stride`-th pixel), coloured from the
@@ -189,25 +208,37 @@ class CameraStream:
                 blob=blob_column(self.color_blobs)))
             self.color_times, self.color_blobs = [], []
 
-    def flush_depth(self) -> None:
-        if self.depth_times:
+    def flush_depth(self, count: int | None = None) -> None:
+        """Send the oldest `count` (default: all) depth views."""
+        count = len(self.depth_times) if count is None else count
+        if count:
+            times, items = self.depth_times[:count], self.depth_items[:count]
+            self.depth_times, self.depth_items = self.depth_times[count:], self.depth_items[count:]
             if self.depth_encoded:
-                columns = rr.EncodedDepthImage.columns(blob=blob_column(self.depth_items))
+                columns = rr.EncodedDepthImage.columns(blob=blob_column(items))
             else:
-                columns = rr.DepthImage.columns(buffer=buffer_column([self._result(i) for i in self.depth_items]))
-            self.logger.send(self.depth_path, self.depth_times, columns)
-            self.depth_times, self.depth_items = [], []
+                views = [self._result(item)[0] for item in items]
+                self._log_raw_depth_format(views[0])
+                columns = rr.DepthImage.columns(buffer=buffer_column(views))
+            self.logger.send(self.depth_path, times, columns)
 
-    def flush_cloud(self) -> None:
-        if self.cloud_times:
-            clouds = [self._result(job) for job in self.cloud_jobs]
-            positions = np.concatenate([p for p, _ in clouds]).astype(np.float32)
-            flat = pa.FixedSizeListArray.from_arrays(pa.array(positions.reshape(-1)), type=_POSITIONS_TYPE)
-            columns = rr.Points3D.columns(positions=flat,
+    def flush_cloud(self, count: int | None = None) -> None:
+        """Send the oldest `count` (default: all) point clouds."""
+        count = len(self.cloud_times) if count is None else count
+        if count:
+            times, jobs = self.cloud_times[:count], self.cloud_jobs[:count]
+            self.cloud_times, self.cloud_jobs = self.cloud_times[count:], self.cloud_jobs[count:]
+            clouds = [self._cloud_of(job) for job in jobs]
+            # numpy, not a pyarrow array: Rerun infers the rows from np.shape, which would copy a pyarrow array
+            positions = np.concatenate([p for p, _ in clouds]).astype(np.float32, copy=False)
+            columns = rr.Points3D.columns(positions=positions,
                                           colors=np.concatenate([c for _, c in clouds])
                                           ).partition([len(p) for p, _ in clouds])
-            self.logger.send(self.cloud_path, self.cloud_times, columns)
-            self.cloud_times, self.cloud_jobs = [], []
+            self.logger.send(self.cloud_path, times, columns)
+
+    def _cloud_of(self, job) -> tuple[np.ndarray, np.ndarray]:
+        result = self._result(job)
+        return result if self.depth_encoded else result[1]
 
     def finish(self) -> None:
         self.flush_color()

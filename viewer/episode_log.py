@@ -93,19 +93,23 @@ class EpisodeLogger:
                     payloads.append(sample.message)
             for stream in streams.values():
                 stream.finish()
-        decoded = {topic: (np.asarray(times, dtype=np.int64),
-                           [schema.message_type_for_topic(topic).FromString(p) for p in payloads])
-                   for topic, (times, payloads) in raw.items()
-                   if topic in schema.TOPIC_TYPES}
-        hand_state = topic_logs.log_hand(self, decoded.get(schema.TOPIC_HAND_STATE), command=False)
-        topic_logs.log_hand(self, decoded.get(schema.TOPIC_HAND_COMMAND), command=True)
-        topic_logs.log_arm(self, decoded.get(schema.TOPIC_ARM_STATE), decoded.get(schema.TOPIC_ARM_COMMAND))
-        topic_logs.log_tactile(self, decoded.get(schema.TOPIC_TACTILE), hand_state)
-        topic_logs.log_action(self, decoded.get(schema.TOPIC_ACTION))
-        topic_logs.log_operator(self, decoded.get(schema.TOPIC_OPERATOR_HAND))
-        topic_logs.log_recorder(self, decoded.get(schema.TOPIC_RECORDER_STATS))
-        topic_logs.log_policy(self, decoded.get(schema.TOPIC_POLICY_ATTENTION))
-        topic_logs.log_retarget(self, decoded.get(schema.TOPIC_RETARGET_DIAGNOSTICS))
+            decoded = {topic: (np.asarray(times, dtype=np.int64),
+                               [schema.message_type_for_topic(topic).FromString(p) for p in payloads])
+                       for topic, (times, payloads) in raw.items()
+                       if topic in schema.TOPIC_TYPES}
+            # the hand's forward kinematics (numpy) on the worker while this thread logs the other topics
+            kinematics = {command: pixels.submit(topic_logs.hand_kinematics, self, decoded.get(topic), command)
+                          for command, topic in ((False, schema.TOPIC_HAND_STATE), (True, schema.TOPIC_HAND_COMMAND))}
+            topic_logs.log_arm(self, decoded.get(schema.TOPIC_ARM_STATE), decoded.get(schema.TOPIC_ARM_COMMAND))
+            topic_logs.log_action(self, decoded.get(schema.TOPIC_ACTION))
+            topic_logs.log_operator(self, decoded.get(schema.TOPIC_OPERATOR_HAND))
+            topic_logs.log_recorder(self, decoded.get(schema.TOPIC_RECORDER_STATS))
+            topic_logs.log_policy(self, decoded.get(schema.TOPIC_POLICY_ATTENTION))
+            topic_logs.log_retarget(self, decoded.get(schema.TOPIC_RETARGET_DIAGNOSTICS))
+            hand_state = topic_logs.log_hand(self, decoded.get(schema.TOPIC_HAND_STATE), False,
+                                             kinematics[False].result())
+            topic_logs.log_hand(self, decoded.get(schema.TOPIC_HAND_COMMAND), True, kinematics[True].result())
+            topic_logs.log_tactile(self, decoded.get(schema.TOPIC_TACTILE), hand_state)
         topic_logs.log_info(self)
         return LogResult(self.plan, dict(self.rows), self.notes, time.perf_counter() - started)
 

@@ -46,8 +46,8 @@ def _joint_matrix(logger: EpisodeLogger, messages) -> tuple[np.ndarray, list[str
     return np.array([codec.joints_from_message(m, names) for m in messages]), names
 
 
-def log_hand(logger: EpisodeLogger, data, command: bool):
-    """Link transforms (the animated model or its ghost) and the joint plots; returns (times, link poses)."""
+def hand_kinematics(logger: EpisodeLogger, data, command: bool):
+    """The expensive half of `log_hand` (numpy, safe on a worker thread): -> (times, q, joint names, link poses)."""
     if data is None:
         return None
     ns, messages = data
@@ -56,7 +56,16 @@ def log_hand(logger: EpisodeLogger, data, command: bool):
     unknown = [j for j in model.moving_joints if j not in names]
     if unknown and not command:
         logger.notes.append(f"/hand/state lacks joints {unknown} of the hand model: drawn at 0")
-    poses = model.forward_kinematics(names, q)
+    return ns, q, names, model.forward_kinematics(names, q)
+
+
+def log_hand(logger: EpisodeLogger, data, command: bool, kinematics=None):
+    """Link transforms (the animated model or its ghost) and the joint plots; returns (times, link poses).
+    `kinematics` is `hand_kinematics(logger, data, command)` when it was computed ahead."""
+    kinematics = kinematics if kinematics is not None else hand_kinematics(logger, data, command)
+    if kinematics is None:
+        return None
+    ns, q, names, poses = kinematics
     for link in logger.plan.hand_links:
         path = E.link_entity(link, command)
         if logger.plan.has(path):
