@@ -9,6 +9,11 @@ rollout length: the scripted demonstrator itself (in-process, lockstep), as a ra
     python benchmarks/policy_closed_loop.py                         # 8 demos, 3000 steps, 10 rollouts, 2 cm jitter
     python benchmarks/policy_closed_loop.py --jitter-cm 0           # the demonstrations' own placement
     python benchmarks/policy_closed_loop.py --demos 4 --steps 1000 --rollouts 3   # quicker
+    python benchmarks/policy_closed_loop.py --tactile-pretrained auto               # one arm only
+
+The policy is trained twice on the same demonstrations, with the tactile pretraining step of the recipe
+(``model.tactile_pretrained: auto``, configs/tiny_cpu.yaml's default) and without it (a random tactile encoder), and
+both are evaluated on the same unseen seeds.
 
 The demonstrations end when the lift does (``--demo-seconds`` 5.2 = reach, descend, close, lift of the scripted
 operator's 8 s cycle): AdapTac conditions on the current frame only, and a full cycle starts and ends at the same
@@ -87,6 +92,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--rollouts", type=int, default=10, help="evaluation rollouts (unseen seeds)")
     parser.add_argument("--rollout-seconds", type=float, default=6.0)
     parser.add_argument("--jitter-cm", type=float, default=2.0, help="uniform xy jitter of the object (cm)")
+    parser.add_argument("--tactile-pretrained", dest="pretrained", choices=("both", "auto", "null"), default="both",
+                        help="train with the tactile pretraining step (auto), without it (null), or both arms")
     parser.add_argument("--workdir", type=Path, default=None, help="keep episodes and the run here (default: temp)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
@@ -103,20 +110,24 @@ def main(argv: list[str] | None = None) -> dict:
                 str(path), "--quiet", *sim_overrides(k, jitter_m), timeout=300)
             paths.append(path)
         record_s = time.perf_counter() - started
-        started = time.perf_counter()
-        run_dir = work / "run"
-        cli("policy.train", "--config", str(CONFIG), "data.dataset_root=null",
-            f"data.episodes=[{', '.join(map(str, paths))}]", f"data.cache_dir={work / 'cache'}",
-            f"output_dir={run_dir}", f"steps={args.steps}", timeout=6 * 3600)
-        train_s = time.perf_counter() - started
-        started = time.perf_counter()
-        results_file = work / "rollouts.json"
-        cli("adaptac_collect.cli", "run-policy", "--rig", "sim", "--checkpoint",
-            str(run_dir / "checkpoints" / "last.pt"), "--duration", str(args.rollout_seconds), "--output",
-            str(work / "rollouts" / "rollout.mcap"), "--rollouts", str(args.rollouts), "--results",
-            str(results_file), "--quiet", *sim_overrides(EVAL_SEED_OFFSET, jitter_m), timeout=3600)
-        rollout_s = time.perf_counter() - started
-        policy_results = json.loads(results_file.read_text())["rollouts"]
+        arms = ["auto", "null"] if args.pretrained == "both" else [args.pretrained]
+        train_s, rollout_s, policy_results = {}, {}, {}
+        for arm in arms:
+            started = time.perf_counter()
+            run_dir = work / f"run_pretrained_{arm}"
+            cli("policy.train", "--config", str(CONFIG), "data.dataset_root=null",
+                f"data.episodes=[{', '.join(map(str, paths))}]", f"data.cache_dir={work / 'cache'}",
+                f"output_dir={run_dir}", f"steps={args.steps}", f"model.tactile_pretrained={arm}", "--quiet",
+                timeout=6 * 3600)
+            train_s[arm] = time.perf_counter() - started
+            started = time.perf_counter()
+            results_file = work / f"rollouts_{arm}.json"
+            cli("adaptac_collect.cli", "run-policy", "--rig", "sim", "--checkpoint",
+                str(run_dir / "checkpoints" / "last.pt"), "--duration", str(args.rollout_seconds), "--output",
+                str(work / f"rollouts_{arm}" / "rollout.mcap"), "--rollouts", str(args.rollouts), "--results",
+                str(results_file), "--quiet", *sim_overrides(EVAL_SEED_OFFSET, jitter_m), timeout=3600)
+            rollout_s[arm] = time.perf_counter() - started
+            policy_results[arm] = json.loads(results_file.read_text())["rollouts"]
     seeds = range(EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + args.rollouts)
     anchor_results = demonstrator(seeds, jitter_m, args.rollout_seconds, check)
     print(
@@ -125,19 +136,24 @@ def main(argv: list[str] | None = None) -> dict:
         f"{seeds.stop - 1}, object jitter {args.jitter_cm:g} cm; success = lift >= "
         f"{100 * check.lift_threshold_m:g} cm for >= {check.hold_s:g} s"
     )
-    print(f"machine: {os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}; "
-          f"record {record_s:.0f} s, train {train_s:.0f} s, rollouts {rollout_s:.0f} s")
+    print(f"machine: {os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}, load "
+          f"{os.getloadavg()[0]:.1f}; record {record_s:.0f} s, train {sum(train_s.values()):.0f} s, rollouts "
+          f"{sum(rollout_s.values()):.0f} s")
     print("| controller | rollouts | successes | success rate | mean highest lift (cm) |\n|---|---|---|---|---|")
     anchor_line, anchor_rate = row("scripted demonstrator (anchor)", anchor_results)
-    policy_line, policy_rate = row("tiny AdapTac (policy)", policy_results)
     print(anchor_line)
-    print(policy_line)
-    ratio = policy_rate / anchor_rate if anchor_rate else float("nan")
-    print(f"policy / demonstrator success rate = {ratio:.2f}")
+    rates = {}
+    for arm, results in policy_results.items():
+        label = "with tactile pretraining" if arm == "auto" else "random tactile encoder"
+        line, rates[arm] = row(f"tiny AdapTac, {label}", results)
+        print(line)
+    ratios = {arm: rate / anchor_rate if anchor_rate else float("nan") for arm, rate in rates.items()}
+    for arm, ratio in ratios.items():
+        print(f"policy (tactile_pretrained={arm}) / demonstrator success rate = {ratio:.2f}")
     report = {
         "demos": args.demos, "steps": args.steps, "rollouts": args.rollouts, "jitter_cm": args.jitter_cm,
-        "policy": policy_results, "demonstrator": anchor_results, "policy_success_rate": policy_rate,
-        "demonstrator_success_rate": anchor_rate, "ratio": ratio,
+        "policy": policy_results, "demonstrator": anchor_results, "policy_success_rate": rates,
+        "demonstrator_success_rate": anchor_rate, "ratio": ratios,
         "seconds": {"record": record_s, "train": train_s, "rollouts": rollout_s},
     }
     if args.json:

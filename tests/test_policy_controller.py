@@ -148,3 +148,40 @@ def test_ensembler_blends_overlapping_chunks_and_targets_come_from_the_6d_rotati
     assert np.allclose(tcp[3:], [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])
     with pytest.raises(ValueError, match="25 values"):
         action_targets(np.zeros(24))
+
+
+class BufferedPolicy:
+    """FoAR-style decisions: plan k names buffer "free" (k even) or "contact" (k odd); action i of plan k has
+    x = 100 k + i."""
+
+    def __init__(self):
+        self.plans = 0
+
+    def reset(self) -> None:
+        self.plans = 0
+
+    def plan(self, observation) -> PolicyDecision:
+        k = self.plans
+        self.plans += 1
+        actions = np.zeros((HORIZON, 25))
+        actions[:, 0] = 100 * k + np.arange(HORIZON)
+        actions[:, 3:9] = IDENTITY_6D
+        return PolicyDecision(actions=actions, tcp_targets=np.zeros((HORIZON, 7)),
+                              hand_targets=np.zeros((HORIZON, 16)),
+                              info={"ensemble_buffer": "free" if k % 2 == 0 else "contact"})
+
+
+def test_chunks_blend_only_within_the_buffer_their_decision_names():
+    latest = LatestSamples()
+    config = PolicyControllerConfig(replan_every=2, asynchronous=False, ensemble="act", ensemble_k=0.01)
+    controller = PolicyController(BufferedPolicy(), latest, _Camera(), "main", config, clock=lambda: 0)
+    controller.reset()
+    xs = []
+    for tick in range(6):
+        _fill(latest, tick)
+        command = controller.step(tick)
+        xs.append(command.tcp_target[0])
+    w = np.exp(-0.01 * np.arange(2))
+    free_blend = (w[0] * 4 + w[1] * 200) / w.sum()  # tick 4: plan 0 (free) and plan 2 (free), oldest first
+    assert xs[:4] == pytest.approx([0, 1, 100, 101])  # plan 1 (contact) is not blended with plan 0 (free)
+    assert xs[4] == pytest.approx(free_blend) and xs[5] == pytest.approx((w[0] * 5 + w[1] * 201) / w.sum())

@@ -28,6 +28,7 @@ from adaptac_collect.session.policy_controller import (
     tap_devices,
 )
 from adaptac_collect.session.recorder import RigDevices
+from adaptac_collect.sim.task_check import LiftCheckConfig
 from policy.inference import InferenceConfig, Policy, TemporalEnsembler
 from policy.training import Trainer
 
@@ -139,6 +140,38 @@ def test_actions_are_clamped_to_joint_limits_and_the_workspace(quick_checkpoint)
     assert np.allclose(base[0, 9:], policy.joint_upper) and np.allclose(base[1, 9:], policy.joint_lower)
     with pytest.raises(ValueError, match="replan_every"):
         Policy.load(quick_checkpoint, config=InferenceConfig(replan_every=9))  # tiny horizon is 8
+
+
+def test_foar_switches_buffers_and_pushes_towards_contact_at_evaluation():
+    """FoAR's eval.py: p < 0.9 -> free-motion buffer; p >= 0.9 -> contact buffer, and while the measured force is
+    still below the task's threshold the chunk moves 6 mm along its planned direction."""
+    from types import SimpleNamespace
+
+    from policy.config import ContactGatingConfig, policy_config
+    from policy.data.normalize import ActionNormalizer
+    from policy.data_config import DataConfig, NormalizationConfig
+    from policy.models import AdapTacPolicy
+    from retarget.hand_model import LeapHandModel
+
+    gating = ContactGatingConfig(force_threshold_newton=8.0)
+    model = AdapTacPolicy(policy_config("foar", size="tiny", contact_gating=gating))
+    hand = LeapHandModel("right")
+    data = DataConfig(normalization=NormalizationConfig("workspace")).with_workspace("sim")
+    policy = Policy(model, data, ActionNormalizer.from_config(data, hand.lower, hand.upper), "right")
+    tcp = np.array([0.40, 0.0, 0.30, 1.0, 0.0, 0.0, 0.0])
+    obs = SimpleNamespace(arm=SimpleNamespace(tcp_pose=tcp))
+    actions = np.zeros((8, 25))
+    actions[:, 0:3] = tcp[:3] + np.array([0.03, 0.04, 0.0]) * np.arange(1, 9)[:, None] / 8  # moving along (3, 4, 0)
+    light, firm = {"obs_net_force": np.array([0.0, 0.0, 1.0])}, {"obs_net_force": np.array([0.0, 9.0, 0.0])}
+    out, buffer = policy._contact_gated(actions, light, {"contact_probability": np.array([0.5])}, obs)
+    assert buffer == "free" and np.array_equal(out, actions)
+    out, buffer = policy._contact_gated(actions, light, {"contact_probability": np.array([0.95])}, obs)
+    assert buffer == "contact"
+    np.testing.assert_allclose(out[:, 0:3] - actions[:, 0:3], np.tile([0.0036, 0.0048, 0.0], (8, 1)), atol=1e-12)
+    out, buffer = policy._contact_gated(actions, firm, {"contact_probability": np.array([0.95])}, obs)
+    assert buffer == "contact" and np.array_equal(out, actions)  # already in contact: no push
+    out, buffer = policy._contact_gated(actions, light, {}, obs)
+    assert buffer == "default" and np.array_equal(out, actions)  # not FoAR
 
 
 # ---- slow: real episodes -------------------------------------------------------------------------------------------
@@ -272,11 +305,14 @@ def test_run_policy_rollouts_report_the_lift_check_and_a_success_rate(trained, t
     assert proc.stdout.count("task: ") == 2 and "success rate " in proc.stdout
     report = json.loads(results.read_text())
     assert [Path(r["episode"]).name for r in report["rollouts"]] == ["eval_000.mcap", "eval_001.mcap"]
-    assert 0.0 <= report["success_rate"] <= 1.0
+    check = LiftCheckConfig(lift_threshold_m=0.03, hold_s=0.4)  # run-policy's defaults (--lift-check-cm 3)
     for r in report["rollouts"]:
         assert isinstance(r["success"], bool) and r["object"] == "cylinder" and r["plans"] >= 1
+        # success is the lift check's verdict on what the rollout did
+        assert r["success"] == (r["max_lift_m"] >= check.lift_threshold_m and r["longest_hold_s"] >= check.hold_s)
         with Episode(r["episode"]) as episode:
             assert episode.info.operator == "policy"
+    assert report["success_rate"] == sum(r["success"] for r in report["rollouts"]) / 2
     # The sim seed advances per rollout: the jittered object starts elsewhere in the second one.
     firsts = []
     for r in report["rollouts"]:
@@ -305,7 +341,11 @@ def test_pretrain_tactile_on_the_episodes_gives_an_encoder_the_policy_loads(trai
          str(trained / "cache"), "--workspace", "sim", "--size", "tiny", "--steps", "150", "--batch-size", "32",
          "--output", str(encoder), "--set", "eval_every=25", "--set", "data.voxel_size_m=0.02", "--quiet"])
     report = json.loads(Path(str(encoder) + ".json").read_text())
-    assert report["frames"]["train"] > 40 and report["kept_step"] > 0
+    assert report["frames"]["train"] > 40
+    # The kept encoder is the evaluation with the lowest validation net-force error (3DTacDex's rule).
+    evaluated = [row for row in report["history"] if row["step"] > 0]
+    best = min(evaluated, key=lambda row: (row["val_net_force"], row["val_reconstruction"]))
+    assert report["kept_step"] == best["step"] and report["val_net_force"] == best["val_net_force"]
     assert report["val_net_force"] < report["initial_val_net_force"]  # it learned to read the net force
     config = load_train_config(TINY, ["data.dataset_root=null", "data.episodes=[x.mcap]",
                                       f"model.tactile_pretrained={encoder}"])
@@ -336,7 +376,16 @@ def test_closed_loop_benchmark_runs_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "policy_closed_loop", bench)
     spec.loader.exec_module(bench)
     report = bench.main(["--demos", "2", "--steps", "20", "--rollouts", "1", "--rollout-seconds", "2",
-                         "--workdir", str(tmp_path), "--json", str(tmp_path / "closed_loop.json")])
-    assert len(report["policy"]) == 1 and len(report["demonstrator"]) == 1
+                         "--tactile-pretrained", "auto", "--workdir", str(tmp_path),
+                         "--json", str(tmp_path / "closed_loop.json")])
     assert report["demonstrator"][0]["max_lift_m"] < 0.01  # 2 s of the scripted cycle is still reaching
     assert (tmp_path / "closed_loop.json").is_file() and len(list((tmp_path / "demos").glob("*.mcap"))) == 2
+    # The policy row comes from real rollouts of the trained checkpoint, through run-policy.
+    (rollout,) = report["policy"]["auto"]
+    assert rollout["plans"] >= 2 and rollout["actions_sent"] >= 4 * rollout["plans"] - 4
+    with Episode(rollout["episode"]) as episode:
+        assert episode.info.operator == "policy"
+        assert episode.metadata[schema.METADATA_ROBOT]["policy_checkpoint"].endswith("last.pt")
+        assert len(list(episode.messages([schema.TOPIC_ACTION]))) == rollout["actions_sent"]
+    assert report["policy_success_rate"]["auto"] == float(rollout["success"])
+    assert (tmp_path / "run_pretrained_auto" / "tactile" / "encoder.pt").is_file()  # the recipe's pretraining ran

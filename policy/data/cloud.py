@@ -12,6 +12,7 @@ from functools import cached_property
 
 import cv2
 import numpy as np
+import torch
 
 # Voxel keys pack three shifted coordinates into 15-bit fields (|c| < 2**14 voxels: 82 m at 5 mm) above an 18-bit
 # field for the point's index, so one plain (SIMD) sort of int64 keys both groups points by voxel and says where each
@@ -111,8 +112,12 @@ def depth_to_points(depth: np.ndarray, camera: PinholeCamera, workspace_min=None
 
 def voxel_keys(coords: np.ndarray) -> np.ndarray:
     """(N, 3) integer voxel coordinates -> (N,) int64 keys that sort in (x, y, z) lexicographic order."""
-    c = coords.astype(np.int64) + _KEY_OFFSET
-    return (c[:, 0] << (2 * _KEY_BITS)) | (c[:, 1] << _KEY_BITS) | c[:, 2]
+    c = coords.astype(np.int64)
+    c += _KEY_OFFSET
+    keys = c[:, 0] << (2 * _KEY_BITS)
+    keys |= c[:, 1] << _KEY_BITS
+    keys |= c[:, 2]
+    return keys
 
 
 def keys_to_coords(keys: np.ndarray) -> np.ndarray:
@@ -145,14 +150,21 @@ def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float):
     else:
         order = np.argsort(keys)
         keys = keys[order]
-    starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+    first = np.concatenate([[True], keys[1:] != keys[:-1]])
+    starts = np.flatnonzero(first)
     counts = np.diff(np.append(starts, n))
-
-    def mean(values):
-        sums = np.add.reduceat(np.asarray(values, dtype=np.float32)[order], starts, axis=0)
-        return (sums / counts[:, None]).astype(np.float32)
-
-    return keys_to_coords(keys[starts]), mean(points), (None if colors is None else mean(colors)), counts
+    # Per-voxel means without gathering the rows into sorted order: each point's voxel rank (scattered back to the
+    # input order) drives one index_add over (point, channel) rows, xyz and colour together. A 4x4 transform of 30k
+    # points is a fraction of a millisecond; the gather + np.add.reduceat over strided (N, 3) rows this replaces
+    # took 2-4 ms per call and most of an augmented sample's time (issue 11, benchmarks/policy_data.py).
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.cumsum(first) - 1
+    values = points if colors is None else np.concatenate([points, colors], axis=1, dtype=np.float32)
+    sums = torch.zeros((len(starts), values.shape[1]), dtype=torch.float32)
+    sums.index_add_(0, torch.from_numpy(rank), torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32)))
+    means = sums.numpy() / counts[:, None].astype(np.float32)
+    xyz, rgb = means[:, :3], (None if colors is None else means[:, 3:])
+    return keys_to_coords(keys[starts]), xyz, rgb, counts
 
 
 def cloud_from_rgbd(
@@ -180,7 +192,11 @@ def cloud_features(xyz: np.ndarray, rgb: np.ndarray | None, use_color: bool, col
     """Sparse-encoder input features: xyz in metres (C=3), or xyz + ImageNet-normalised rgb (C=6)."""
     if not use_color:
         return np.ascontiguousarray(xyz, dtype=np.float32)
-    colour = (np.asarray(rgb, np.float32) / 255.0 - np.asarray(color_mean, np.float32)) / np.asarray(
-        color_std, np.float32
-    )
-    return np.concatenate([xyz.astype(np.float32), colour], axis=1)
+    # (rgb / 255 - mean) / std as one multiply-add written into the output's colour columns.
+    std = np.asarray(color_std, np.float32)
+    scale, offset = np.float32(1.0 / 255.0) / std, -np.asarray(color_mean, np.float32) / std
+    out = np.empty((len(xyz), 6), dtype=np.float32)
+    out[:, :3] = xyz
+    np.multiply(rgb, scale, out=out[:, 3:], casting="unsafe")
+    out[:, 3:] += offset
+    return out
