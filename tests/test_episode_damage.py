@@ -1,7 +1,7 @@
 """Damage never passes silently: real episodes on disk, damaged the ways files get damaged, read back.
 
-Two sources of real MCAP files: an episode recorded by the real CLI on the sim rig in lockstep (the 43-copy sweep of
-issue 14: truncations, bit flips, zeroed 4 KB blocks, garbage tails, empty, foreign, not MCAP), and small episodes
+Two sources of real MCAP files: an episode recorded by the real CLI on the sim rig in lockstep (a 44-copy sweep after
+issue 14's 43: truncations, bit flips, zeroed 4 KB blocks, garbage tails, empty, foreign, not MCAP), and small episodes
 the episode writer puts on disk with many chunks (the hypothesis property: random damage, every read returns exactly
 the original messages or raises EpisodeError; repair never raises anything else and keeps only original messages).
 """
@@ -170,7 +170,7 @@ def damaged_copies(path: Path) -> dict[str, tuple[bytes, tuple[int, int] | None]
         return data[:at], (at, n)
 
     rng = random.Random(14)
-    copies = {f"cut at {at}": cut(at) for at in (12, 20, 40, n // 4, n // 2, 3 * n // 4, n - 1, n - 8, n - 37,
+    copies = {f"cut at {at}": cut(at) for at in (4, 12, 20, 40, n // 4, n // 2, 3 * n // 4, n - 1, n - 8, n - 37,
                                                  layout.summary_start, data_end + 13)}
     copies |= {
         "flip in the header record": flip(20),
@@ -222,7 +222,7 @@ def test_every_damaged_copy_is_reported_and_repair_handles_every_shape(sim_episo
     extents = chunk_extents(sim_episode)
     assert len(original) > 1000 and len(extents) > 5
     copies = damaged_copies(sim_episode)
-    assert len(copies) == 42
+    assert len(copies) == 43
     copies_on_disk = {name: (tmp_path / f"copy{k}.mcap", hit) for k, (name, (blob, hit)) in enumerate(copies.items())}
     for (path, _), (blob, _) in zip(copies_on_disk.values(), copies.values()):
         path.write_bytes(blob)
@@ -245,7 +245,7 @@ def test_every_damaged_copy_is_reported_and_repair_handles_every_shape(sim_episo
         outcomes[name] = check_repair(path, original, untouched, tmp_path / f"repaired{len(outcomes)}.mcap")
     assert outcomes["a foreign MCAP file"].startswith("refused") and "not an adaptac episode" in \
         outcomes["a foreign MCAP file"]
-    for name in ("empty", "text, not MCAP", "cut at 12", "cut at 20"):
+    for name in ("empty", "text, not MCAP", "cut at 4", "cut at 12", "cut at 20"):
         assert outcomes[name].startswith("refused"), (name, outcomes[name])
     # damage outside every chunk's records costs no message
     size = sim_episode.stat().st_size

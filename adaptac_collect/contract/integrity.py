@@ -85,6 +85,27 @@ def _record_at(buffer: bytes | memoryview, offset: int, opcode: int, what: str, 
     return length
 
 
+def ends_with_footer(end: bytes) -> bool:
+    """Whether `end` is a footer record followed by the closing magic."""
+    if len(end) < FOOTER_BYTES + len(MCAP_MAGIC) or end[-len(MCAP_MAGIC):] != MCAP_MAGIC:
+        return False
+    opcode, length = RECORD_HEADER.unpack_from(end, len(end) - len(MCAP_MAGIC) - FOOTER_BYTES)
+    return opcode == Opcode.FOOTER and length == FOOTER_BYTES - RECORD_HEADER.size
+
+
+def bytes_after_footer(f, size: int) -> int:
+    """How many bytes follow a footer record + closing magic near the end of the file (0: none found)."""
+    window = min(size, TAIL_SEARCH_BYTES)
+    f.seek(size - window)
+    tail = f.read(window)
+    position = len(tail)
+    while (position := tail.rfind(MCAP_MAGIC, 0, position)) >= FOOTER_BYTES:
+        opcode, length = RECORD_HEADER.unpack_from(tail, position - FOOTER_BYTES)
+        if opcode == Opcode.FOOTER and length == FOOTER_BYTES - RECORD_HEADER.size:
+            return len(tail) - position - len(MCAP_MAGIC)
+    return 0
+
+
 def read_layout(f: io.BufferedIOBase, size: int) -> FileLayout:
     """Header, footer and Data End of a file that starts and ends with the MCAP magic; checks the summary CRC."""
     f.seek(len(MCAP_MAGIC))

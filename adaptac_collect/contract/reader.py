@@ -96,13 +96,16 @@ def _check_container(path: Path, allow_appended: bool = False) -> tuple[int, str
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(len(MCAP_MAGIC))
+        if 0 < size < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head):
+            raise TruncatedEpisodeError(path, f"the file is cut inside the MCAP magic ({size} bytes): nothing was "
+                                              f"recorded", "re-record the episode")
         if head != MCAP_MAGIC:
             kind = "an empty file" if size == 0 else f"not an MCAP file (starts with {head[:8]!r})"
             raise ForeignFileError(path, kind, "pass an episode recorded by `adaptac-collect record`")
         f.seek(max(0, size - len(MCAP_MAGIC) - integrity.FOOTER_BYTES))
         end = f.read(len(MCAP_MAGIC) + integrity.FOOTER_BYTES)
         tail = end[-len(MCAP_MAGIC):]
-        appended = 0 if _is_footer(end) else _bytes_after_footer(f, size)
+        appended = 0 if integrity.ends_with_footer(end) else integrity.bytes_after_footer(f, size)
     if appended:
         problem = (f"{appended} bytes of something else follow the end of the episode (its footer ends at byte "
                    f"{size - appended})")
@@ -116,27 +119,6 @@ def _check_container(path: Path, allow_appended: bool = False) -> tuple[int, str
             REPAIR_FIX.format(path=path),
         )
     return size, None
-
-
-def _is_footer(end: bytes) -> bool:
-    """Whether `end` is a footer record followed by the closing magic."""
-    if len(end) < integrity.FOOTER_BYTES + len(MCAP_MAGIC) or end[-len(MCAP_MAGIC):] != MCAP_MAGIC:
-        return False
-    opcode, length = _RECORD_HEADER.unpack_from(end, len(end) - len(MCAP_MAGIC) - integrity.FOOTER_BYTES)
-    return opcode == Opcode.FOOTER and length == integrity.FOOTER_BYTES - _RECORD_HEADER.size
-
-
-def _bytes_after_footer(f, size: int) -> int:
-    """How many bytes follow a footer record + closing magic near the end of the file (0: none found)."""
-    window = min(size, integrity.TAIL_SEARCH_BYTES)
-    f.seek(size - window)
-    tail = f.read(window)
-    position = len(tail)
-    while (position := tail.rfind(MCAP_MAGIC, 0, position)) >= integrity.FOOTER_BYTES:
-        opcode, length = _RECORD_HEADER.unpack_from(tail, position - integrity.FOOTER_BYTES)
-        if opcode == Opcode.FOOTER and length == integrity.FOOTER_BYTES - _RECORD_HEADER.size:
-            return len(tail) - position - len(MCAP_MAGIC)
-    return 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -99,10 +99,14 @@ class _Hints:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     expected: dict[str, int] | None = None
+    data_end: int | None = None  # where the Data End record lies: the walk never reads into the summary
 
 
 def _summary_hints(f, size: int) -> _Hints:
     try:
+        f.seek(size - len(MCAP_MAGIC) - integrity.FOOTER_BYTES)
+        if not integrity.ends_with_footer(f.read(len(MCAP_MAGIC) + integrity.FOOTER_BYTES)):
+            size -= integrity.bytes_after_footer(f, size)  # garbage appended after an intact footer
         layout = integrity.read_layout(f, size)
         if not layout.summary_start or not layout.summary_crc:
             return _Hints()  # a summary without a CRC cannot be trusted in a damaged file
@@ -119,7 +123,7 @@ def _summary_hints(f, size: int) -> _Hints:
             if channel_id in summary.channels:
                 topic = summary.channels[channel_id].topic
                 expected[topic] = expected.get(topic, 0) + n
-    return _Hints(offsets, dict(summary.schemas), dict(summary.channels), expected)
+    return _Hints(offsets, dict(summary.schemas), dict(summary.channels), expected, layout.data_end)
 
 
 class _Salvage:
@@ -169,6 +173,12 @@ class _Salvage:
         opcode, length = RECORD_HEADER.unpack_from(self.buf, position)
         return opcode in _DATA_OPCODES and position + RECORD_HEADER.size + length <= self.size
 
+    def _is_footer(self, position: int) -> bool:
+        if position + integrity.FOOTER_BYTES > self.size:
+            return False
+        opcode, length = RECORD_HEADER.unpack_from(self.buf, position)
+        return opcode == Opcode.FOOTER and length == integrity.FOOTER_BYTES - RECORD_HEADER.size
+
     def skip_to(self, position: int, target: int, why: str) -> int:
         self.report.bytes_unreadable += target - position
         self.report.note(f"bytes {position}..{target} unreadable ({why})")
@@ -177,11 +187,12 @@ class _Salvage:
     # ---- the walk ---------------------------------------------------------------------------------------------
     def walk(self, start: int) -> None:
         position = start
-        while position < self.size:
+        limit = self.hints.data_end if self.hints.data_end is not None else self.size
+        while position < limit:
             if not self._fits(position):
-                if self.buf[position : position + RECORD_HEADER.size] and self.buf[position] == Opcode.FOOTER:
-                    break  # a file without a Data End record but with a footer: done
-                position = self.skip_to(position, self.resync(position), "no record starts there")
+                if self._is_footer(position):
+                    break  # a writer that wrote no Data End record: the footer ends the data
+                position = self.skip_to(position, min(limit, self.resync(position)), "no record starts there")
                 continue
             opcode, length = RECORD_HEADER.unpack_from(self.buf, position)
             end = position + RECORD_HEADER.size + length
@@ -195,7 +206,7 @@ class _Salvage:
                     self.report.chunks_dropped += 1
                 # Never trust a damaged record's length (the damage may be in it): go on from the next record that
                 # proves itself.
-                position = self.skip_to(position, self.resync(position),
+                position = self.skip_to(position, min(limit, self.resync(position)),
                                         f"a damaged {Opcode(opcode).name.lower()} record: {exc}")
                 continue
             position = end
@@ -358,7 +369,11 @@ def repair(source: os.PathLike | str, output: os.PathLike | str | None = None,
         raise EpisodeError(source, "an empty file: nothing was ever written to it, there is nothing to recover",
                            NOTHING_TO_RECOVER_FIX)
     with open(source, "rb") as f:
-        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        head = f.read(len(MCAP_MAGIC))
+        if size < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head):
+            raise EpisodeError(source, f"the file is cut inside the MCAP magic ({size} bytes): nothing was recorded, "
+                                       f"there is nothing to recover", NOTHING_TO_RECOVER_FIX)
+        if head != MCAP_MAGIC:
             raise EpisodeError(source, "not an MCAP file (bad magic); there is nothing to recover",
                                "pass the episode's .mcap or .mcap.recording file")
         hints = _summary_hints(f, size)
@@ -393,6 +408,10 @@ def _salvage(source: Path, size: int, temporary: Path, report: RepairReport, hin
             report.note("the MCAP header record is damaged")
             data_start = salvage.skip_to(len(MCAP_MAGIC), salvage.resync(len(MCAP_MAGIC)), "a damaged header")
         salvage.walk(data_start)
+        if not salvage.metadata_names and not report.messages and not report.chunks_kept:
+            raise EpisodeError(source, f"nothing past the MCAP header survives ({size} bytes, "
+                                       f"{report.bytes_unreadable} of them unreadable): there is nothing to recover",
+                               NOTHING_TO_RECOVER_FIX)
         if schema.METADATA_EPISODE not in salvage.metadata_names:
             what = (f"{report.messages} messages survive, but " if report.messages else "")
             raise EpisodeError(source, f"{what}no '{schema.METADATA_EPISODE}' metadata record does: it is damaged, "
