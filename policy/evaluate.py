@@ -160,7 +160,7 @@ def cmd_eval(args) -> int:
 
 
 def register(sub) -> None:
-    ev = sub.add_parser("eval", help="evaluate a policy on a sim task: success rate (95 % Wilson), AEL, per trial",
+    ev = sub.add_parser("eval", help="evaluate a policy on a sim task: success rate (95 %% Wilson), AEL, per trial",
                         description=__doc__.split("\n\n")[1] if __doc__ else None)
     ev.add_argument("--task", required=True, help="sim task: open_box, reorient, flip, pick_cube")
     ev.add_argument("--checkpoint", required=True, help="checkpoint from adaptac-train (.pt or its folder)")

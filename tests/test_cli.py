@@ -109,4 +109,11 @@ def test_help_everywhere():
     assert "record" in run_cli("--help").stdout
     for command in ("record", "info", "repair"):
         assert "usage" in run_cli(command, "--help").stdout
+    # every sub-command's help renders (a bare % in a help string breaks argparse only when help is printed)
+    import argparse
+    from adaptac_collect.cli.main import build_parser
+    subparsers = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert len(subparsers.choices) > 10
+    for name, parser in subparsers.choices.items():
+        assert parser.format_help().startswith("usage"), name
     assert f"(schema v{schema.SCHEMA_VERSION})" in (Path(__file__).parents[1] / "README.md").read_text()  # documented
