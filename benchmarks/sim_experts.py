@@ -24,6 +24,8 @@ from adaptac_collect.sim.tasks.rollout import MODES, scripted_rollout  # noqa: E
 from policy.evaluate import wilson_interval  # noqa: E402
 
 PASS_RATE = 0.9  # the issue's bar for each expert
+# the alternative camera for Flip, behind and above the robot (position, look-at): it hides less of the sponge
+OVER_THE_SHOULDER_CAMERA = ((0.02, -0.22, 0.62), (0.52, 0.0, 0.02))
 
 
 def measure(task: str, mode: str, seeds: range) -> dict:
@@ -50,6 +52,8 @@ def main(argv=None) -> int:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
     parser.add_argument("--json", help="also write the rows to this file")
+    parser.add_argument("--occlusion-seeds", type=int, default=5,
+                        help="flip episodes rendered to measure how much of the sponge the hand hides (0: skip)")
     args = parser.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     rows = [measure(task, mode, seeds) for task in args.tasks for mode in MODES]
@@ -60,6 +64,14 @@ def main(argv=None) -> int:
         print(f"| {r['task']} | {r['mode']} | {r['successes']}/{r['episodes']} = {100 * r['rate']:.0f} % | "
               f"{100 * r['wilson95'][0]:.0f}-{100 * r['wilson95'][1]:.0f} % | {steps} | {r['mean_attempts']:.2f} | "
               f"{r['wall_s_per_episode']:.2f} |")
+    if args.occlusion_seeds and "flip" in args.tasks:
+        occluded = sponge_visibility(range(args.occlusion_seeds))
+        shoulder = sponge_visibility(range(args.occlusion_seeds), camera=OVER_THE_SHOULDER_CAMERA)
+        for stage in occluded:
+            print(f"flip, {stage} stage, hand on the sponge: {100 * occluded[stage]:.0f} % of the sponge visible from "
+                  f"the task's camera, {100 * shoulder[stage]:.0f} % from an over-the-shoulder camera "
+                  f"({args.occlusion_seeds} seeds; against the same views without the hand)")
+        rows.append({"visible_fraction": occluded, "over_the_shoulder_visible_fraction": shoulder})
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     ok = all(r["rate"] >= PASS_RATE for r in rows if r["mode"] == "expert") and \
@@ -70,3 +82,54 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def sponge_visibility(seeds: range, camera: tuple | None = None, size=(160, 120)) -> dict[str, float]:
+    """Flip: per stage (contact, manipulate while the hand touches the sponge), the fraction of the sponge's pixels
+    (its colour) the camera sees, against the same view rendered with the hand made invisible; `camera` = (position, look_at) instead of the task's
+    over-the-shoulder camera."""
+    import dataclasses as dc
+
+    import mujoco
+    import numpy as np
+
+    from adaptac_collect.sim import SimRig, SimRigConfig
+    from adaptac_collect.sim.tasks import make_task
+
+    task = make_task("flip")
+    fractions: dict[str, list[float]] = {"contact": [], "manipulate": []}
+    for seed in seeds:
+        config = task.rig_config(SimRigConfig(camera_enabled=False, image_width=size[0], image_height=size[1]),
+                                 seed)
+        if camera is not None:
+            config = dc.replace(config, camera_position=camera[0], camera_look_at=camera[1])
+        colour = np.array(config.objects[0].rgba[:3]) * 255
+        with SimRig(config) as rig:
+            rig.use_lockstep()
+            renderer = mujoco.Renderer(rig.model, size[1], size[0])
+            hand_geoms = np.flatnonzero(np.isin(rig.model.geom_bodyid, rig.index.hand_bodies))
+            rgba = rig.model.geom_rgba[hand_geoms].copy()
+
+            def sponge_pixels(hide_hand: bool) -> int:
+                rig.model.geom_rgba[hand_geoms, 3] = 0.0 if hide_hand else rgba[:, 3]
+                renderer.update_scene(rig.data, camera=config.camera_name)
+                image = renderer.render().astype(float)
+                rig.model.geom_rgba[hand_geoms] = rgba
+                return int((np.abs(image - colour).max(axis=2) < 40).sum())
+
+            monitor, expert = task.monitor(rig), task.expert(rig, seed)
+            t, seen = 0.0, {stage: [] for stage in fractions}
+            while not monitor.done:
+                pose, q = expert.act(t)
+                rig.set_tcp_target(pose)
+                rig.set_hand_target(q)
+                rig.advance(0.1)
+                t += 0.1
+                monitor.sample()
+                if monitor.stage in seen and rig.hand_touches(task.object_name):
+                    seen[monitor.stage].append(sponge_pixels(False) / max(sponge_pixels(True), 1))
+            renderer.close()
+        for stage, values in seen.items():
+            if values:
+                fractions[stage].append(float(np.mean(values)))
+    return {stage: float(np.mean(v)) if v else float("nan") for stage, v in fractions.items()}

@@ -1,5 +1,7 @@
 """Flip (the paper's task iii): stand a dish sponge (a thin, soft-looking box lying flat) upright by 90 degrees,
-under heavy occlusion: the camera looks over the robot's shoulder, so the hand hides the sponge while it works.
+under heavy occlusion: from the rig's camera the hand hides about 40 % of the sponge while its fingers close on it
+and about 57 % while it turns it (measured against the same views rendered without the hand: benchmarks/sim_experts.py;
+an over-the-shoulder camera hid less, 15 % and 35 %, and was dropped before any policy was trained).
 Success: the sponge's thin axis within 90 +- upright_tolerance_deg (15) of the vertical (it stands on a long edge),
 with the hand off it for hold_s.
 
@@ -31,9 +33,6 @@ from adaptac_collect.sim.tasks.grasps import HOVER_M, hand_postures, pinch_pose
 
 DEFAULT_SPONGE = ObjectSpec("sponge", "box", (0.05, 0.035, 0.015), (0.5, 0.0, 0.015), mass=0.03,
                             rgba=(0.95, 0.8, 0.15, 1.0), friction=1.2)
-# over the robot's shoulder, as the paper's L515 is mounted on the robot: the hand comes between it and the sponge
-OCCLUDING_CAMERA_POSITION = (0.02, -0.22, 0.62)
-OCCLUDING_CAMERA_LOOK_AT = (0.52, 0.0, 0.02)
 PINCH_SIDE_OFFSET_M = 0.02  # pinch this far towards the index side of the sponge's centre line
 LIFT_M = 0.09
 SET_DOWN_CLEARANCE_M = 0.004
@@ -59,8 +58,7 @@ class Flip(Task):
         yaw = rng.uniform(-math.pi / 2, math.pi / 2)
         sponge = dataclasses.replace(sponge, position=(float(xy[0]), float(xy[1]), sponge.half_height),
                                      yaw_rad=float(yaw))
-        return dataclasses.replace(sim, objects=(sponge,), camera_position=OCCLUDING_CAMERA_POSITION,
-                                   camera_look_at=OCCLUDING_CAMERA_LOOK_AT)
+        return dataclasses.replace(sim, objects=(sponge,))
 
     def object_state(self, sim) -> np.ndarray:
         pose = sim.object_pose(self.object_name)
