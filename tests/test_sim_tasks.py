@@ -28,7 +28,7 @@ def rollout(name: str, seed: int, mode: str = "expert", max_steps: int = 300):
     return outcome, monitor
 
 
-@pytest.mark.parametrize("name", PAPER_TASKS)
+@pytest.mark.parametrize("name", (*PAPER_TASKS, "pick_cube"))
 def test_the_expert_succeeds_and_doing_nothing_or_an_open_hand_fails(name):
     outcome, monitor = rollout(name, seed=7)
     assert outcome.success and outcome.task == name, outcome
