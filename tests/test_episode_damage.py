@@ -279,7 +279,8 @@ def test_a_zeroed_4kb_block_mid_file_is_an_error_naming_what_is_lost(sim_episode
     # `info` refuses it by default and, asked to, prints what is left and what is lost (exit status 1 both times)
     strict = subprocess.run([sys.executable, "-m", "adaptac_collect.cli", "info", str(damaged)], cwd=REPO,
                             capture_output=True, text=True, timeout=120)
-    assert strict.returncode == 1 and "is damaged" in strict.stderr and "Traceback" not in strict.stderr
+    assert strict.returncode == 1 and "Traceback" not in strict.stderr and str(damaged) in strict.stderr
+    assert f"{len(lost_messages)} of {len(read_all(sim_episode))} messages lost" in strict.stderr
     lenient = subprocess.run([sys.executable, "-m", "adaptac_collect.cli", "info", "--skip-damaged", str(damaged)],
                              cwd=REPO, capture_output=True, text=True, timeout=120)
     assert lenient.returncode == 1 and f"{len(lost_messages)} of {len(read_all(sim_episode))} messages lost" in \

@@ -53,7 +53,13 @@ def cmd_info(args) -> int:
     for path in args.episodes:
         try:
             with Episode(path, on_damage="skip" if args.skip_damaged else "raise") as episode:
+                # everything checked first (message indexes and the data CRC too, which a read does not need)
+                damage = episode.damage_report()
+                if damage.damaged and not args.skip_damaged:
+                    episode.verify()  # raises, naming the damage
                 summary = summarize(episode)
+                if damage.damaged:
+                    summary.damage = damage
                 print(format_summary(summary))
                 if summary.damage is not None:
                     status = EXIT_FAILED  # readable in part: still a failure for scripts
