@@ -475,10 +475,12 @@ def main(argv: list[str] | None = None) -> dict:
         results = bench_recorder(config, Path(tmp), recorder_config, taps=[view] if view else None)
         if view is not None:
             view.close()
+            view_cores = view.thread_cpu_s / results["wall_s"] if results["wall_s"] > 0 else 0.0
             results["live_view"] = {"shown": view.shown, "dropped": view.dropped, "thinned": view.thinned,
-                                    "error": repr(view.error) if view.error else ""}
+                                    "thread_cores": view_cores, "error": repr(view.error) if view.error else ""}
             print(f"live view on: {view.shown} messages shown, {view.dropped} dropped by the view (its own copies), "
-                  f"{view.thinned} camera images thinned", flush=True)
+                  f"{view.thinned} camera images thinned; its thread {view_cores:.3f} cores (in the recorder "
+                  "process's figure below, with Rerun's own threads)", flush=True)
     results["background_niceness"] = args.background_niceness
     results["depth_encoding"] = args.depth_encoding
     results["machine"] = machine

@@ -80,7 +80,7 @@ def test_a_three_episode_session_driven_by_keys(tmp_path):
 
     out = tmp_path / "dataset"
     term = Terminal("record", "--rig", "sim", "--episodes", "3", "--duration", "0.5", "--reset-s", "inf",
-                    "--task", "keys", "--out", str(out))
+                    "--out", str(out))
     try:
         term.expect(re.escape(KeyBindings().help()))  # the keys are listed on screen
         term.expect(r"episode 1/3: the rig is at home; press SPACE to start")

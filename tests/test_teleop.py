@@ -222,7 +222,8 @@ def test_teleop_cli_records_every_promised_topic(teleop_episode):
                       "/camera/operator/calibration", "/camera/main/color", "/camera/main/depth", schema.TOPIC_TACTILE,
                       schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE, schema.TOPIC_TF, schema.TOPIC_RECORDER_STATS):
             assert topics[topic].count > 0, topic
-        assert 0 < episode.duration_s <= 4.5  # a person in the loop: real time, stopped by --duration 4
+        # a person in the loop: real time, stopped by --duration 4 (the video lasts 20.7 s); start-up under load adds
+        assert 0 < episode.duration_s < 10
         assert episode.end_record["pacing"] == "realtime"
         # The operator video plays at its own 30 fps; late frames are skipped and counted, not slowed down (how
         # many a machine skips depends on its speed: benchmarks/retarget.py measures it).

@@ -127,6 +127,7 @@ class LiveView:
         self.dropped = 0  # messages the view could not take (its queue was full)
         self.thinned = 0  # camera images left out by `camera_rate_hz`
         self.shown = 0  # messages sent to Rerun
+        self.thread_cpu_s = 0.0  # the view thread's CPU time (Rerun's own encoder threads not included)
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
@@ -184,6 +185,12 @@ class LiveView:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.config.niceness)
         except (AttributeError, OSError, PermissionError):
             pass
+        try:
+            self._loop()
+        finally:
+            self.thread_cpu_s = time.thread_time()
+
+    def _loop(self) -> None:
         episode: _EpisodeView | None = None
         next_flush = time.monotonic() + self.config.flush_interval_s
         while True:
