@@ -16,6 +16,7 @@ import bisect
 import io
 import mmap
 import os
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,7 +112,7 @@ def _summary_hints(f, size: int) -> _Hints:
         if not layout.summary_start or not layout.summary_crc:
             return _Hints()  # a summary without a CRC cannot be trusted in a damaged file
         summary = integrity.read_summary(f, layout)
-    except (StructureDamage, OSError, ValueError):
+    except (StructureDamage, OSError, ValueError, struct.error):  # no trustworthy summary: walk without hints
         return _Hints()
     offsets = sorted({c.chunk_start_offset for c in summary.chunk_indexes}
                      | {m.offset for m in summary.metadata_indexes} | {a.offset for a in summary.attachment_indexes}
