@@ -178,3 +178,15 @@ def test_rerun_mcap_convert_opens_the_png_depth_episode(recorded, tmp_path):
     assert len(blobs) == len(frames)
     for blob, frame in zip(blobs, frames):
         np.testing.assert_array_equal(_png(blob), frame)
+
+
+def test_the_depth_encoding_benchmark_prints_every_row(recorded, capsys):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        import depth_encoding
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    depth_encoding.main(["--episode", str(recorded["raw"]), "--frames", "4"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("sim ", "synthetic "))]
+    assert len(rows) == 2 * len(depth_encoding.VARIANTS)
+    assert all(float(row.split()[-1]) >= 0 for row in rows)  # every encoding read back exactly (else it raises)
