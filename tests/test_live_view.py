@@ -62,19 +62,27 @@ def test_the_live_view_shows_what_view_shows(tmp_path):
     assert entities(temporal) == entities(offline_temporal, not_depth)  # the same entities as `view`
     live_layout, offline_layout = blueprint_origins(live_rrd), blueprint_origins(offline_rrd)
     assert live_layout == {o for o in offline_layout if not_depth(o)}  # and the same layout
-    # every hand state sample animates the hand's links; every tactile frame reaches the heatmaps and the force plot
+    # The 100 Hz streams at the view's rate, camera colour at its own (the recording keeps every sample): each
+    # sample shown animates every hand link, reaches every heatmap and the force plot.
+    config = LiveViewConfig()
+
+    def thinned(rows: int, topic: str, rate_hz: float) -> bool:
+        most = SECONDS * rate_hz + 1
+        return 0.6 * most <= rows <= most < counts[topic]
+
     rows = collections.Counter({entity: n for (entity, column), n in temporal.items()})
     hand_links = [e for e in rows if e.startswith(E.HAND + "/") and e.count("/") == E.HAND.count("/") + 1]
-    assert hand_links and all(rows[e] == counts[schema.TOPIC_HAND_STATE] for e in hand_links)
+    hand_rows = rows[hand_links[0]]
+    assert thinned(hand_rows, schema.TOPIC_HAND_STATE, config.stream_rate_hz)
+    assert all(rows[e] == hand_rows for e in hand_links)
+    tactile_rows = temporal[(E.plot_entity("tactile", "net_force"), "Scalars:scalars")]
+    assert thinned(tactile_rows, schema.TOPIC_TACTILE, config.stream_rate_hz)
     for pad in PAD_NAMES:
-        assert temporal[(E.heatmap_entity(pad), "Image:buffer")] == counts[schema.TOPIC_TACTILE]
-    assert temporal[(E.plot_entity("tactile", "net_force"), "Scalars:scalars")] == counts[schema.TOPIC_TACTILE]
-    assert temporal[(E.OPERATOR_SKELETON, "Points3D:positions")] == counts[schema.TOPIC_OPERATOR_HAND]
-    assert temporal[(E.TCP, "Transform3D:translation")] == counts[schema.TOPIC_ARM_STATE]
-    # colour thinned to the view's rate (the recording keeps every frame)
-    shown = temporal[(E.color_entity("main"), "EncodedImage:blob")]
-    expected = SECONDS * LiveViewConfig().camera_rate_hz
-    assert 0.8 * expected <= shown <= expected + 1 < counts["/camera/main/color"]
+        assert temporal[(E.heatmap_entity(pad), "Image:buffer")] == tactile_rows
+    assert thinned(temporal[(E.TCP, "Transform3D:translation")], schema.TOPIC_ARM_STATE, config.stream_rate_hz)
+    assert temporal[(E.OPERATOR_SKELETON, "Points3D:positions")] == counts[schema.TOPIC_OPERATOR_HAND]  # 30 Hz: all
+    assert thinned(temporal[(E.color_entity("main"), "EncodedImage:blob")], "/camera/main/color",
+                   config.camera_rate_hz)
 
 
 class StalledView(LiveView):

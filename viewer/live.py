@@ -7,8 +7,8 @@ session reaches them without `adaptac_collect` importing the viewer.
 The live view is a recorder tap: the recorder offers it every message it has written, and `offer` only appends to a
 bounded queue (a full queue drops the view's copy, counted; the recording loses nothing). A thread of its own, at
 background priority, turns what queued up into Rerun column batches every `flush_interval_s`, with the viewer's own
-logging functions (`viewer.topic_logs`, `viewer.scene_log`) and the plan/blueprint of `view`. Camera images are
-thinned to `camera_rate_hz` when offered, before they cost anything.
+logging functions (`viewer.topic_logs`, `viewer.scene_log`) and the plan/blueprint of `view`. Camera colour is
+thinned to `camera_rate_hz` and the 100 Hz streams to `stream_rate_hz` when offered, before they cost anything.
 """
 
 from __future__ import annotations
@@ -27,6 +27,12 @@ from adaptac_collect.contract import schema
 
 LIVE_MODES = ("native", "web")  # --view; "save:DIR" writes one .rrd per episode (tests, benchmarks)
 _BEGIN, _END, _CLOSE = "begin", "end", "close"
+# What the live view draws (besides camera colour), and which of those come too fast for a person to need them all.
+SHOWN_TOPICS = frozenset((schema.TOPIC_HAND_STATE, schema.TOPIC_HAND_COMMAND, schema.TOPIC_ARM_STATE,
+                          schema.TOPIC_ARM_COMMAND, schema.TOPIC_TACTILE, schema.TOPIC_ACTION,
+                          schema.TOPIC_OPERATOR_HAND, schema.TOPIC_RECORDER_STATS, schema.TOPIC_POLICY_ATTENTION,
+                          schema.TOPIC_RETARGET_DIAGNOSTICS))
+FAST_TOPICS = frozenset((schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE, schema.TOPIC_TACTILE))
 
 
 def label_in_index(dataset_root: Path, episode_path: Path, label: str) -> None:
@@ -42,6 +48,7 @@ class LiveViewConfig:
     queue_messages: int = 4000  # messages waiting for the view thread; beyond, the view drops (and counts) its copy
     flush_interval_s: float = 0.1  # the view sends what queued up this often (Rerun columns, not message by message)
     camera_rate_hz: float = 10.0  # colour images shown per camera per second (a person watching needs no more)
+    stream_rate_hz: float = 30.0  # at most this many samples per second of the 100 Hz streams (tactile, hand, arm)
     niceness: int = 10  # the view thread yields to the recorder's device loops
     close_timeout_s: float = 10.0
 
@@ -123,7 +130,8 @@ class LiveView:
         self.announce = announce
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_messages)
         self._camera_period_ns = int(1e9 / config.camera_rate_hz)
-        self._next_image_ns: dict[str, int] = {}
+        self._stream_period_ns = int(1e9 / config.stream_rate_hz)
+        self._next_ns: dict[str, int] = {}
         self.dropped = 0  # messages the view could not take (its queue was full)
         self.thinned = 0  # camera images left out by `camera_rate_hz`
         self.shown = 0  # messages sent to Rerun
@@ -145,18 +153,25 @@ class LiveView:
 
     # ---- the tap (called on the recorder's writer thread: never blocks) -----------------------------------------
     def begin_episode(self, episode_path, info, calibration, hand_model_urdf, joint_names) -> None:
-        self._next_image_ns.clear()
+        self._next_ns.clear()
         self._control((_BEGIN, (Path(episode_path), info, dict(calibration), hand_model_urdf, tuple(joint_names))))
 
     def offer(self, topic: str, message, log_time_ns: int) -> None:
-        if topic.startswith("/camera/") and not topic.endswith("/calibration"):
+        if topic.startswith("/camera/"):
             if not topic.endswith("/color"):
-                self.thinned += 1  # depth is not shown live (the point cloud is the costliest part of a view)
-                return
-            if log_time_ns < self._next_image_ns.get(topic, 0):
+                if topic.endswith("/depth"):
+                    self.thinned += 1  # depth is not shown live (the point cloud is the costliest part of a view)
+                return  # calibrations: the episode's calibration record has them
+            period = self._camera_period_ns
+        elif topic in SHOWN_TOPICS:
+            period = self._stream_period_ns if topic in FAST_TOPICS else 0
+        else:
+            return  # /tf and the like: the live view draws nothing from them
+        if period:
+            if log_time_ns < self._next_ns.get(topic, 0):
                 self.thinned += 1
                 return
-            self._next_image_ns[topic] = log_time_ns + self._camera_period_ns
+            self._next_ns[topic] = log_time_ns + period
         try:
             self._queue.put_nowait((topic, message, log_time_ns))
         except queue.Full:
@@ -170,7 +185,7 @@ class LiveView:
         self._thread.join(timeout=self.config.close_timeout_s)
         if self.dropped or self.thinned:
             self.announce(f"live view: showed {self.shown} messages; dropped {self.dropped} it could not keep up "
-                          f"with, thinned {self.thinned} camera images (the recording has them all)")
+                          f"with, thinned {self.thinned} (the recording has them all)")
 
     def _control(self, item) -> None:
         """Episode boundaries must arrive: they wait for room (the view thread empties the queue)."""
