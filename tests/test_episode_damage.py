@@ -235,7 +235,10 @@ def test_every_damaged_copy_is_reported_and_repair_handles_every_shape(sim_episo
         # 2. the index records it as damaged, never ok
         row, flags = analyze_file(str(path))
         assert row["status"] != "ok" and flags[0][0] == row["status"], name
-        assert str(path) in row["error"] or row["status"] in ("foreign", "truncated", "corrupt"), name
+        if row["status"] in ("corrupt", "truncated"):  # the fix: repair, or re-record when nothing was recorded
+            assert "adaptac-collect repair" in row["error"] or "re-record" in row["error"], name
+        else:
+            assert row["status"] == "foreign" and ("not an" in row["error"] or "empty" in row["error"]), name
         # 3. repair: a verified episode of original messages only, none lost from untouched chunks, or a clear refusal
         untouched = None
         if hit is not None and name != "a foreign MCAP file":
