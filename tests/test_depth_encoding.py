@@ -190,3 +190,28 @@ def test_the_depth_encoding_benchmark_prints_every_row(recorded, capsys):
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("sim ", "synthetic "))]
     assert len(rows) == 2 * len(depth_encoding.VARIANTS)
     assert all(float(row.split()[-1]) >= 0 for row in rows)  # every encoding read back exactly (else it raises)
+
+
+def test_a_depth_frame_that_does_not_decode_is_left_out_and_named(recorded, tmp_path):
+    """One damaged PNG inside an intact file: the viewer shows the rest and says what it left out."""
+    damaged = tmp_path / "damaged.mcap"
+    cloud_every = round(30 / ViewConfig().pointcloud_rate_hz)  # the point cloud's frames: 0, 6, 12, ...
+    with Episode(recorded["png"]) as source:
+        writer = EpisodeWriter(damaged, source.info, source.calibration, hand_model_urdf=source.hand_model_urdf)
+        index = 0
+        for sample in source.messages():
+            if sample.topic == DEPTH:
+                if index == cloud_every:
+                    sample.message.data = b"\x89PNG but not really"
+                index += 1
+            writer.write(sample.topic, sample.message, sample.log_time_ns, sample.publish_time_ns)
+        writer.close()
+    result = run_cli("view", damaged, "--save", tmp_path / "damaged.rrd")
+    assert "1 depth frame(s) do not decode and are not shown (first: depth PNG (19 bytes) does not decode)" \
+        in result.stdout
+    run_cli("view", recorded["png"], "--save", tmp_path / "intact.rrd")
+    damaged_rows, _, _ = rrd_rows(tmp_path / "damaged.rrd")
+    intact_rows, _, _ = rrd_rows(tmp_path / "intact.rrd")
+    cloud = (E.pointcloud_entity("main"), "Points3D:positions")
+    assert damaged_rows[cloud] == intact_rows[cloud] - 1
+    assert damaged_rows[(E.TCP, "Transform3D:translation")] == intact_rows[(E.TCP, "Transform3D:translation")]

@@ -88,6 +88,7 @@ class CameraStream:
         self.ray_x = (u - model.cx) / model.fx
         self.ray_y = (v - model.cy) / model.fy
         self.uncoloured = _pack_rgba(np.array([cfg.colors.uncoloured_point]))[0]
+        self.undecodable: list[str] = []  # why each depth frame that did not decode failed (appended by the worker)
 
     def _run(self, fn, *args):
         """On the worker thread when there is one (a Future), else now."""
@@ -132,7 +133,7 @@ class CameraStream:
                 self._log_encoded_depth_format(message)
                 self._add_view(t, message.data)
             if want_cloud:
-                self._add_cloud(t, self._run(self._cloud, message, color))
+                self._add_cloud(t, self._run(self._png_cloud, message, color))
             return
         # raw 16UC1: parsing (a 0.6-2 MB copy), decoding and decimating all happen on the worker, once per frame
         job = self._run(self._raw_depth, raw, want_view, want_cloud, color)
@@ -167,23 +168,36 @@ class CameraStream:
                 format=fmt, meter=1.0 / self.model.depth_scale_m, colormap="Turbo"), static=True)
             self.depth_format_logged = True
 
+    def _decode(self, message) -> np.ndarray | None:
+        """A depth frame, or None (counted, and named in the episode's notes) when it does not decode: one damaged
+        frame must not stop the review of the rest."""
+        try:
+            return codec.decode_depth(message)
+        except codec.DecodeError as exc:
+            self.undecodable.append(str(exc))
+            return None
+
     def _raw_depth(self, raw: bytes, want_view: bool, want_cloud: bool, color: bytes | None):
         """Worker thread: -> (the decimated view or None, the point cloud or None) of one RawImage."""
-        message = schema.RawImage.FromString(raw)
+        depth = self._decode(schema.RawImage.FromString(raw))
         view = cloud = None
-        if want_view:
+        if depth is not None and want_view:
             s = self.logger.config.depth_image_stride
-            view = np.ascontiguousarray(codec.decode_depth(message)[::s, ::s])
-        if want_cloud:
-            cloud = self._cloud(message, color)
+            view = np.ascontiguousarray(depth[::s, ::s])
+        if depth is not None and want_cloud:
+            cloud = self._cloud(depth, color)
         return view, cloud
 
-    def _cloud(self, message, color: bytes | None) -> tuple[np.ndarray, np.ndarray]:
+    def _png_cloud(self, message, color: bytes | None):
+        depth = self._decode(message)
+        return None if depth is None else self._cloud(depth, color)
+
+    def _cloud(self, depth: np.ndarray, color: bytes | None) -> tuple[np.ndarray, np.ndarray]:
         """Worker thread: the depth frame back-projected (every `pointcloud_stride`-th pixel), coloured from the
         matching colour frame when there is one."""
         cfg = self.logger.config
         s = cfg.pointcloud_stride
-        z = codec.decode_depth(message)[::s, ::s].astype(np.float32) * self.model.depth_scale_m
+        z = depth[::s, ::s].astype(np.float32) * self.model.depth_scale_m
         valid = (z > cfg.pointcloud_min_depth_m) & (z < cfg.pointcloud_max_depth_m)
         zv = z[valid]
         points = np.stack([self.ray_x[valid] * zv, self.ray_y[valid] * zv, zv], axis=1)
@@ -218,6 +232,10 @@ class CameraStream:
                 columns = rr.EncodedDepthImage.columns(blob=blob_column(items))
             else:
                 views = [self._result(item)[0] for item in items]
+                times = [t for t, view in zip(times, views) if view is not None]
+                views = [view for view in views if view is not None]
+                if not views:
+                    return
                 self._log_raw_depth_format(views[0])
                 columns = rr.DepthImage.columns(buffer=buffer_column(views))
             self.logger.send(self.depth_path, times, columns)
@@ -229,6 +247,10 @@ class CameraStream:
             times, jobs = self.cloud_times[:count], self.cloud_jobs[:count]
             self.cloud_times, self.cloud_jobs = self.cloud_times[count:], self.cloud_jobs[count:]
             clouds = [self._cloud_of(job) for job in jobs]
+            times = [t for t, cloud in zip(times, clouds) if cloud is not None]
+            clouds = [cloud for cloud in clouds if cloud is not None]
+            if not clouds:
+                return
             # numpy, not a pyarrow array: Rerun infers the rows from np.shape, which would copy a pyarrow array
             positions = np.concatenate([p for p, _ in clouds]).astype(np.float32, copy=False)
             columns = rr.Points3D.columns(positions=positions,
@@ -236,7 +258,7 @@ class CameraStream:
                                           ).partition([len(p) for p, _ in clouds])
             self.logger.send(self.cloud_path, times, columns)
 
-    def _cloud_of(self, job) -> tuple[np.ndarray, np.ndarray]:
+    def _cloud_of(self, job) -> tuple[np.ndarray, np.ndarray] | None:
         result = self._result(job)
         return result if self.depth_encoded else result[1]
 
@@ -244,3 +266,6 @@ class CameraStream:
         self.flush_color()
         self.flush_depth()
         self.flush_cloud()
+        if self.undecodable:
+            self.logger.notes.append(f"camera {self.model.name!r}: {len(self.undecodable)} depth frame(s) do not "
+                                     f"decode and are not shown (first: {self.undecodable[0]})")
