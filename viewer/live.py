@@ -46,7 +46,9 @@ def label_in_index(dataset_root: Path, episode_path: Path, label: str) -> None:
 @dataclass(frozen=True)
 class LiveViewConfig:
     queue_messages: int = 4000  # messages waiting for the view thread; beyond, the view drops (and counts) its copy
-    flush_interval_s: float = 0.1  # the view sends what queued up this often (Rerun columns, not message by message)
+    # The view sends what queued up this often, as Rerun columns: every send has a fixed cost (measured: the view
+    # thread took 0.13-0.17 cores at 0.1 s, 0.09 at 0.5 s with the recorder benchmark's streams).
+    flush_interval_s: float = 0.25
     camera_rate_hz: float = 10.0  # colour images shown per camera per second (a person watching needs no more)
     stream_rate_hz: float = 30.0  # at most this many samples per second of the 100 Hz streams (tactile, hand, arm)
     niceness: int = 10  # the view thread yields to the recorder's device loops
