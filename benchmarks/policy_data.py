@@ -72,6 +72,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--cores", type=int, default=2, help="pin the process (and its workers) to this many CPUs")
+    parser.add_argument("--profile", type=int, default=200, metavar="N",
+                        help="CPU-time profile of N augmented samples in-process: where a sample's time goes (0: off)")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         cpus = sorted(os.sched_getaffinity(0))[: args.cores]
@@ -122,6 +124,29 @@ def main() -> None:
                 rate = loader_rate(ds, workers, args.batch_size, args.seconds)
                 verdict = ("ok" if rate >= GOAL_SAMPLES_PER_S else "MISS") if workers == args.workers else ""
                 print(f"{name:34s} {workers:7d} {rate:10.0f} {1e3 / rate:10.2f} {verdict:>6s}")
+        if args.profile:
+            profile_samples(PolicyDataset(episodes, cache, settings[-1][1]), args.profile, settings[-1][0])
+
+
+def profile_samples(dataset, n: int, name: str, rows: int = 10) -> None:
+    """Per-function CPU time (not wall time: the figure holds on a loaded machine) of ``n`` samples."""
+    import cProfile
+    import io
+    import pstats
+
+    for i in range(3):
+        dataset[i]
+    profiler = cProfile.Profile(time.process_time)
+    started = time.process_time()
+    profiler.enable()
+    for i in range(n):
+        dataset[i % len(dataset)]
+    profiler.disable()
+    total_ms = 1e3 * (time.process_time() - started) / n
+    out = io.StringIO()
+    pstats.Stats(profiler, stream=out).sort_stats("tottime").print_stats(rows)
+    print(f"\nwhere an augmented sample's CPU time goes ({name}; {total_ms:.2f} ms per sample with the profiler):")
+    print("\n".join(line for line in out.getvalue().splitlines() if line.strip())[-(rows + 2) * 120:])
 
 
 if __name__ == "__main__":

@@ -590,3 +590,20 @@ def test_config_matches_the_policy_contract():
         DataConfig(workspace_min_m=(0, 0, 2), workspace_max_m=(1, 1, 1))
     with pytest.raises(ValueError, match="unknown workspace preset"):
         DataConfig().with_workspace("mars")
+
+
+def test_voxelize_first_keeps_each_voxels_first_point_and_mean_averages():
+    rng = np.random.default_rng(4)
+    points = rng.uniform(0, 0.1, (400, 3)).astype(np.float32)  # 2 cm voxels: ~125 cells, several points each
+    colors = rng.uniform(0, 255, (400, 3)).astype(np.float32)
+    coords, xyz, rgb, counts = voxelize(points, colors, 0.02)
+    coords_first, xyz_first, rgb_first, counts_first = voxelize(points, colors, 0.02, reduce="first")
+    assert np.array_equal(coords, coords_first) and np.array_equal(counts, counts_first) and counts.max() > 1
+    cell = np.floor(points / np.float32(0.02)).astype(np.int64)
+    for k in range(len(coords)):
+        members = np.flatnonzero((cell == coords[k]).all(axis=1))
+        np.testing.assert_allclose(xyz[k], points[members].mean(axis=0), rtol=1e-5)
+        np.testing.assert_allclose(rgb[k], colors[members].mean(axis=0), rtol=1e-5)
+        assert np.array_equal(xyz_first[k], points[members[0]]) and np.array_equal(rgb_first[k], colors[members[0]])
+    with pytest.raises(ValueError, match="reduce"):
+        voxelize(points, colors, 0.02, reduce="median")

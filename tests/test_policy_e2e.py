@@ -4,7 +4,6 @@ from the CLI reproduces a training episode, run-policy records /policy/attention
 
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys
@@ -191,7 +190,7 @@ def trained(episodes, tmp_path_factory) -> Path:
     """configs/tiny_cpu.yaml trained from the CLI on the two episodes."""
     root = tmp_path_factory.mktemp("tiny_run")
     run(["-m", "policy.train", "--config", str(TINY), *episode_overrides(episodes, root / "cache", root / "run"),
-         "--quiet"], timeout=600)
+         "--quiet"], timeout=1200)  # a budget on a loaded 2-core machine, not a speed claim
     return root
 
 

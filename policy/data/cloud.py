@@ -128,9 +128,16 @@ def keys_to_coords(keys: np.ndarray) -> np.ndarray:
     return out
 
 
-def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float):
-    """Points (N, 3) m (+ colours (N, 3), any dtype) -> (coords (M, 3) int32 sorted unique, mean xyz (M, 3) float32,
-    mean colour (M, 3) float32 or None, points per voxel (M,) int64)."""
+def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, reduce: str = "mean"):
+    """Points (N, 3) m (+ colours (N, 3), any dtype) -> (coords (M, 3) int32 sorted unique, xyz (M, 3) float32,
+    colour (M, 3) float32 or None, points per voxel (M,) int64).
+
+    ``reduce="mean"``: each voxel's mean point and colour (open3d's voxel_down_sample; building clouds from depth).
+    ``reduce="first"``: the voxel's first point, as MinkowskiEngine's default quantisation (one point per voxel kept)
+    that RISE applies to its augmented, already voxelised clouds; used to re-voxelise augmented samples, where a
+    voxel rarely holds more than one point and the averaging pass was most of a sample's time."""
+    if reduce not in ("mean", "first"):
+        raise ValueError(f"reduce must be 'mean' or 'first', got {reduce!r}")
     if voxel_size <= 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
     n = len(points)
@@ -148,11 +155,15 @@ def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float):
         packed = np.sort((keys << _INDEX_BITS) | np.arange(n, dtype=np.int64))
         order, keys = packed & _INDEX_MASK, packed >> _INDEX_BITS
     else:
-        order = np.argsort(keys)
+        order = np.argsort(keys, kind="stable")  # stable: the first point of a voxel comes first
         keys = keys[order]
     first = np.concatenate([[True], keys[1:] != keys[:-1]])
     starts = np.flatnonzero(first)
     counts = np.diff(np.append(starts, n))
+    if reduce == "first":
+        kept = order[starts]  # (key, index) pairs sort by index within a voxel: its first input point
+        xyz = np.asarray(points[kept], dtype=np.float32)
+        return keys_to_coords(keys[starts]), xyz, (None if colors is None else colors[kept].astype(np.float32)), counts
     # Per-voxel means without gathering the rows into sorted order: each point's voxel rank (scattered back to the
     # input order) drives one index_add over (point, channel) rows, xyz and colour together. A 4x4 transform of 30k
     # points is a fraction of a millisecond; the gather + np.add.reduceat over strided (N, 3) rows this replaces

@@ -356,7 +356,8 @@ class PolicyDataset(Dataset):
                 centroid = xyz.mean(axis=0, dtype=np.float64) if len(xyz) else np.zeros(3)
             transform = aug.sample_transform(rng, cfg.augmentation, centroid)
             colors = aug.jitter_colors(rng, rgb, cfg.augmentation) if cfg.use_color else None
-            coords, xyz, colors, _ = voxelize(aug.transform_points(transform, xyz), colors, cfg.voxel_size_m)
+            coords, xyz, colors, _ = voxelize(aug.transform_points(transform, xyz), colors, cfg.voxel_size_m,
+                                              reduce="first")
             rgb = colors
             pads = aug.transform_poses(transform, f["pad_poses"][t].astype(np.float64))
             tactile = tactile_features(pads, f["taxel_forces"][t], cfg.taxel_force_scale_newton, cfg.euler_convention)
