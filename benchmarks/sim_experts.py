@@ -56,7 +56,7 @@ def main(argv=None) -> int:
                         help="flip episodes rendered to measure how much of the sponge the hand hides (0: skip)")
     args = parser.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    rows = [measure(task, mode, seeds) for task in args.tasks for mode in MODES]
+    rows = [measure(task, mode, seeds) for task in args.tasks for mode in MODES] if args.seeds > 0 else []
     print("| task | controller | success | 95 % Wilson | mean steps to success | mean attempts | s / episode |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
@@ -64,6 +64,7 @@ def main(argv=None) -> int:
         print(f"| {r['task']} | {r['mode']} | {r['successes']}/{r['episodes']} = {100 * r['rate']:.0f} % | "
               f"{100 * r['wilson95'][0]:.0f}-{100 * r['wilson95'][1]:.0f} % | {steps} | {r['mean_attempts']:.2f} | "
               f"{r['wall_s_per_episode']:.2f} |")
+    extra = {}
     if args.occlusion_seeds and "flip" in args.tasks:
         occluded = sponge_visibility(range(args.occlusion_seeds))
         shoulder = sponge_visibility(range(args.occlusion_seeds), camera=OVER_THE_SHOULDER_CAMERA)
@@ -71,17 +72,14 @@ def main(argv=None) -> int:
             print(f"flip, {stage} stage, hand on the sponge: {100 * occluded[stage]:.0f} % of the sponge visible from "
                   f"the task's camera, {100 * shoulder[stage]:.0f} % from an over-the-shoulder camera "
                   f"({args.occlusion_seeds} seeds; against the same views without the hand)")
-        rows.append({"visible_fraction": occluded, "over_the_shoulder_visible_fraction": shoulder})
+        extra = {"flip_visible_fraction": occluded, "over_the_shoulder_visible_fraction": shoulder}
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        Path(args.json).write_text(json.dumps({"rows": rows, **extra}, indent=2))
     ok = all(r["rate"] >= PASS_RATE for r in rows if r["mode"] == "expert") and \
         all(r["successes"] == 0 for r in rows if r["mode"] != "expert")
     print("PASS" if ok else "FAIL", f"(expert >= {100 * PASS_RATE:.0f} %, nothing and open hand 0 %)")
     return 0 if ok else 1
 
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 def sponge_visibility(seeds: range, camera: tuple | None = None, size=(160, 120)) -> dict[str, float]:
@@ -133,3 +131,7 @@ def sponge_visibility(seeds: range, camera: tuple | None = None, size=(160, 120)
             if values:
                 fractions[stage].append(float(np.mean(values)))
     return {stage: float(np.mean(v)) if v else float("nan") for stage, v in fractions.items()}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

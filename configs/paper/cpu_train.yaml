@@ -18,7 +18,7 @@ data:
   config:
     voxel_size_m: 0.02
 batch_size: 8
-steps: 1500
+steps: 2000
 optimizer:
   lr: 1.0e-3
   tactile_lr: 1.0e-3

@@ -1,7 +1,8 @@
 """Flip (the paper's task iii): stand a dish sponge (a thin, soft-looking box lying flat) upright by 90 degrees,
-under heavy occlusion: from the rig's camera the hand hides about 40 % of the sponge while its fingers close on it
-and about 57 % while it turns it (measured against the same views rendered without the hand: benchmarks/sim_experts.py;
-an over-the-shoulder camera hid less, 15 % and 35 %, and was dropped before any policy was trained).
+under heavy occlusion: from the rig's camera the hand hides about a third of the sponge while its fingers close on it
+and about half while it turns it (32 % and 55 % over 5 seeds, against the same views rendered without the hand:
+benchmarks/sim_experts.py; an over-the-shoulder camera hid less, 24 % and 34 %, and was dropped before any policy
+was trained).
 Success: the sponge's thin axis within 90 +- upright_tolerance_deg (15) of the vertical (it stands on a long edge),
 with the hand off it for hold_s.
 
