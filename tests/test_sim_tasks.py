@@ -145,3 +145,31 @@ def test_recorded_expert_episodes_are_labelled_by_index_from_their_task_check(tm
     _cli("label", str(tmp_path / failed), "--discard")
     _cli("index", str(tmp_path), "--rebuild")
     assert "discard" in next(row for row in _cli("ls", str(tmp_path)).stdout.splitlines() if row.startswith(failed))
+
+
+def test_a_goal_counts_only_once_the_hand_has_let_go():
+    """Open Box: the lid passes the open angle while the expert still carries it; with a hold shorter than the carry
+    the check must still wait for the release."""
+    task = make_task(TaskConfig(name="open_box", hold_s=0.2))
+    with SimRig(task.rig_config(SimRigConfig(camera_enabled=False), 7)) as rig:
+        rig.use_lockstep()
+        monitor, expert = task.monitor(rig), task.expert(rig, 7)
+        t, held_open = 0.0, 0.0
+        while expert.stage_name != "back_off":
+            pose, q = expert.act(t)
+            rig.set_tcp_target(pose)
+            rig.set_hand_target(q)
+            rig.advance(0.05)
+            t += 0.05
+            monitor.sample()
+            if task.goal(rig, monitor.start_state)[0] and rig.hand_touches("box"):
+                held_open += 0.05
+        assert held_open > 0.2 and not monitor.succeeded  # open long enough, but in the hand
+        while not monitor.done:
+            pose, q = expert.act(t)
+            rig.set_tcp_target(pose)
+            rig.set_hand_target(q)
+            rig.advance(0.05)
+            t += 0.05
+            monitor.sample()
+        assert monitor.succeeded and not rig.hand_touches("box")
