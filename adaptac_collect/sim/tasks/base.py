@@ -89,6 +89,7 @@ class Task(abc.ABC):
 
     name: str = ""
     release_required = True  # the goal counts only with the hand off the object
+    noisy_depth = True  # TaskConfig.depth_noise turns the L515 noise model on (the paper tasks)
     object_name = "object"  # the object of the goal, contacts and stages
 
     def __init__(self, config: TaskConfig | None = None):
@@ -103,7 +104,7 @@ class Task(abc.ABC):
         """The rig config of the episode with placement seed `seed` (also the rig's seed: depth noise)."""
         rng = np.random.default_rng([_stable_hash(self.name), seed])
         config = self.scene(dataclasses.replace(sim, seed=seed), rng)
-        if self.config.depth_noise and self.name != "pick_cube":
+        if self.config.depth_noise and self.noisy_depth:
             config = dataclasses.replace(config, depth_noise=dataclasses.replace(config.depth_noise, enabled=True))
         return config
 

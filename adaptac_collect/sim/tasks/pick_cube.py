@@ -17,6 +17,7 @@ from adaptac_collect.sim.tasks.base import Expert, Segment, Task, TaskError
 class PickCube(Task):
     name = "pick_cube"
     release_required = False  # the object is lifted in the hand
+    noisy_depth = False  # the closed-loop pick benchmark's clean depth, as before the tasks existed
     manipulate_threshold = 0.01  # m of lift
 
     def scene(self, sim: SimRigConfig, rng: np.random.Generator) -> SimRigConfig:
