@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from adaptac_collect.sim.tasks import PAPER_TASKS, TaskConfig  # noqa: E402
-from adaptac_collect.sim.tasks.rollout import MODES, scripted_rollout  # noqa: E402
+from adaptac_collect.sim.tasks.rollout import MODES, drive, scripted_rollout  # noqa: E402
 from policy.evaluate import wilson_interval  # noqa: E402
 
 PASS_RATE = 0.9  # the bar for each expert
@@ -116,16 +116,13 @@ def sponge_visibility(seeds: range, camera: tuple | None = None, size=(160, 120)
                 return int((np.abs(image - colour).max(axis=2) < 40).sum())
 
             monitor, expert = task.monitor(rig), task.expert(rig, seed)
-            t, seen = 0.0, {stage: [] for stage in fractions}
-            while not monitor.done:
-                pose, q = expert.act(t)
-                rig.set_tcp_target(pose)
-                rig.set_hand_target(q)
-                rig.advance(0.1)
-                t += 0.1
-                monitor.sample()
+            seen = {stage: [] for stage in fractions}
+
+            def look():
                 if monitor.stage in seen and rig.hand_touches(task.object_name):
                     seen[monitor.stage].append(sponge_pixels(False) / max(sponge_pixels(True), 1))
+
+            drive(rig, expert, monitor, 0.0, lambda: monitor.done, on_tick=look, tick_s=0.1)
             renderer.close()
         for stage, values in seen.items():
             if values:

@@ -19,7 +19,7 @@ from adaptac_collect.sim import SimRig, SimRigConfig
 from adaptac_collect.sim.config import DepthNoiseConfig, ObjectSpec
 from adaptac_collect.sim.depth_noise import apply_depth_noise
 from adaptac_collect.sim.tasks import PAPER_TASKS, TaskConfig, TaskError, make_task
-from adaptac_collect.sim.tasks.rollout import scripted_rollout
+from adaptac_collect.sim.tasks.rollout import TICK_S, drive, scripted_rollout
 
 
 
@@ -154,22 +154,12 @@ def test_a_goal_counts_only_once_the_hand_has_let_go():
     with SimRig(task.rig_config(SimRigConfig(camera_enabled=False), 7)) as rig:
         rig.use_lockstep()
         monitor, expert = task.monitor(rig), task.expert(rig, 7)
-        t, held_open = 0.0, 0.0
-        while expert.stage_name != "back_off":
-            pose, q = expert.act(t)
-            rig.set_tcp_target(pose)
-            rig.set_hand_target(q)
-            rig.advance(0.05)
-            t += 0.05
-            monitor.sample()
-            if task.goal(rig, monitor.start_state)[0] and rig.hand_touches("box"):
-                held_open += 0.05
-        assert held_open > 0.2 and not monitor.succeeded  # open long enough, but in the hand
-        while not monitor.done:
-            pose, q = expert.act(t)
-            rig.set_tcp_target(pose)
-            rig.set_hand_target(q)
-            rig.advance(0.05)
-            t += 0.05
-            monitor.sample()
+        held_open = []
+
+        def count_held_open():
+            held_open.append(task.goal(rig, monitor.start_state)[0] and rig.hand_touches("box"))
+
+        t = drive(rig, expert, monitor, 0.0, lambda: expert.stage_name == "back_off", on_tick=count_held_open)
+        assert sum(held_open) * TICK_S > 0.2 and not monitor.succeeded  # open long enough, but in the hand
+        drive(rig, expert, monitor, t, lambda: monitor.done)
         assert monitor.succeeded and not rig.hand_touches("box")

@@ -3,6 +3,8 @@ expert's arm motion with the hand held open. What the expert benchmark and the t
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from adaptac_collect.sim.config import SimRigConfig
@@ -26,15 +28,23 @@ def scripted_rollout(config: TaskConfig, seed: int, mode: str = "expert",
     try:
         rig.use_lockstep()
         monitor, expert = task.monitor(rig), task.expert(rig, seed)
-        t = 0.0
-        while not monitor.done:
-            pose, q = expert.act(t)
-            if mode != "nothing":
-                rig.set_tcp_target(pose)
-                rig.set_hand_target(np.asarray(OPEN_HAND_Q) if mode == "open_hand" else q)
-            rig.advance(TICK_S)
-            t += TICK_S
-            monitor.sample()
+        drive(rig, expert, monitor, 0.0, lambda: monitor.done, mode)
         return monitor.outcome(), monitor, expert.attempts
     finally:
         rig.close()
+
+
+def drive(rig, expert, monitor: TaskMonitor, t_s: float, until: Callable[[], bool], mode: str = "expert",
+          on_tick: Callable[[], None] | None = None, tick_s: float = TICK_S) -> float:
+    """Tick the expert (as `mode` says) and the check every `tick_s` until `until()`; -> the episode time reached."""
+    while not until():
+        pose, q = expert.act(t_s)
+        if mode != "nothing":
+            rig.set_tcp_target(pose)
+            rig.set_hand_target(np.asarray(OPEN_HAND_Q) if mode == "open_hand" else q)
+        rig.advance(tick_s)
+        t_s += tick_s
+        monitor.sample()
+        if on_tick is not None:
+            on_tick()
+    return t_s
