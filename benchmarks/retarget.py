@@ -174,6 +174,27 @@ def bench_end_to_end(video: Path, model: Path, max_frames: int | None):
     return frames / elapsed, frames, tracked, size
 
 
+def bench_before(video: Path, model: Path, max_frames: int | None):
+    """The pipeline as it was (the issue's "before"): two hands looked for (palm detection on every frame), decode,
+    track and retarget one after the other in one thread. -> (fps, frames, tracked)."""
+    from retarget.trackers import MediaPipeHandTracker, VideoSource
+
+    retargeter = SeqRetargeter(RetargetConfig())
+    config = TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(model), num_hands=2, two_hand_fallback=False))
+    frames = tracked = 0
+    with MediaPipeHandTracker(config) as tracker, VideoSource(video) as source:
+        tic = time.perf_counter()
+        for frame in source:
+            hand = tracker.track(frame.rgb, frame.timestamp_ns)
+            retargeter.retarget_frame(hand)
+            frames += 1
+            tracked += hand.tracked
+            if max_frames and frames >= max_frames:
+                break
+        elapsed = time.perf_counter() - tic
+    return frames / elapsed, frames, tracked
+
+
 def bench_arm_target(video: Path, model: Path, still_window_frames: int):
     """The arm target while teleoperating from the video (monocular: no depth), without and with the wrist filter:
     TCP target jitter (std about its mean, mm per base axis) over the stillest stretch of the video (the window where
@@ -223,6 +244,8 @@ def main(argv=None) -> int:
     parser.add_argument("--e2e-frames", type=int, default=None, help="limit the end-to-end run to N frames")
     parser.add_argument("--skip-e2e", action="store_true", help="skip the tracker end-to-end run")
     parser.add_argument("--two-hands-anchor", action="store_true", help="also time MediaPipe with num_hands=2")
+    parser.add_argument("--before", action="store_true",
+                        help="also time the pipeline as it was (num_hands=2, sequential) against the same anchor")
     parser.add_argument("--skip-arm", action="store_true", help="skip the arm-target jitter / workspace-limit run")
     parser.add_argument("--still-window", type=int, default=30, help="frames of the still stretch (default 30)")
     args = parser.parse_args(argv)
@@ -272,9 +295,14 @@ def main(argv=None) -> int:
                 two = bench_mediapipe_alone(args.video, args.model, args.e2e_frames, num_hands=2)
                 rows.append(("MediaPipe alone, num_hands=2 (detects every frame)", f"{two[0]:.1f}", str(two[1]),
                              str(two[2])))
+            if args.before:
+                before = bench_before(args.video, args.model, args.e2e_frames)
+                rows.append(("before: num_hands=2, decode + track + retarget in one thread", f"{before[0]:.1f}",
+                             str(before[1]), str(before[2])))
             _table(("path", "frames/s", "frames", "tracked"), rows)
             print(f"end to end / MediaPipe alone: {fps / anchor_fps:.2f} (goal >= 0.90, same frames tracked: "
-                  f"{tracked} vs {anchor[0][2]}); {fps:.1f} fps (goal >= 28 fps)")
+                  f"{tracked} vs {anchor[0][2]}); {fps:.1f} fps (goal >= 28 fps)"
+                  + (f"; before: {before[0] / anchor_fps:.2f}" if args.before else ""))
     if not args.skip_arm and args.video.is_file() and args.model.is_file():
         rows, still, motion = bench_arm_target(args.video, args.model, args.still_window)
         print(f"arm target from the video (monocular depth), stillest {args.still_window} frames from frame {still} "

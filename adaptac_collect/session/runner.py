@@ -313,7 +313,8 @@ class SessionRunner:
         recorder.end_record_extra["pacing"] = pacing
         if not self.quiet:
             what = self.describe(setup, path) if self.describe else f"recording {path} on the {rig.name} rig"
-            how_long = f"for {self.config.duration_s:g} s" if self.config.bounded else "until stopped"
+            until = "until SPACE or Ctrl-C" if self.keys is not None else "until Ctrl-C"
+            how_long = f"for {self.config.duration_s:g} s" if self.config.bounded else until
             episode = f"episode {index + 1}/{self.config.episodes}: " if self.config.episodes > 1 else ""
             print(f"{episode}{what} {how_long} ({'lockstep, sim time' if lockstep else 'real time'})", flush=True)
         self._episode_stop.clear()
