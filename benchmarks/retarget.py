@@ -113,7 +113,8 @@ def bench_batch(keypoints, repeats: int):
 
 def bench_mediapipe_alone(video: Path, model: Path, max_frames: int | None, num_hands: int = 1):
     """The anchor: MediaPipe's HandLandmarker (VIDEO mode, the tracker's settings) alone on the video's frames; only
-    `detect_for_video` is timed (frames are decoded outside the timer). -> (fps, frames, frames with a hand)."""
+    the call is timed (`mp.Image` of the decoded frame + `detect_for_video`; decoding is outside the timer).
+    -> (fps, frames, frames with a hand)."""
     import mediapipe as mp
     from mediapipe.tasks.python import vision
     from mediapipe.tasks.python.core.base_options import BaseOptions
@@ -129,8 +130,8 @@ def bench_mediapipe_alone(video: Path, model: Path, max_frames: int | None, num_
     elapsed, frames, tracked = 0.0, 0, 0
     with vision.HandLandmarker.create_from_options(options) as landmarker, VideoSource(video) as source:
         for frame in source:
+            tic = time.perf_counter()  # from the decoded RGB array: wrapping it is part of calling MediaPipe
             image = mp.Image(image_format=mp.ImageFormat.SRGB, data=frame.rgb)
-            tic = time.perf_counter()
             result = landmarker.detect_for_video(image, frame.timestamp_ns // 1_000_000)
             elapsed += time.perf_counter() - tic
             frames += 1
