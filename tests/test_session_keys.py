@@ -150,3 +150,16 @@ def test_terminal_keys_refuse_a_non_terminal(tmp_path):
             TerminalKeys(handle.fileno())
     with pytest.raises(ValueError, match="distinct single characters"):
         KeyBindings(success="f")
+
+
+def test_a_session_without_keys_pauses_for_the_reset_between_episodes(tmp_path):
+    out = tmp_path / "dataset"
+    args = [sys.executable, "-m", "adaptac_collect.cli", "record", "--rig", "synthetic", "--episodes", "2",
+            "--duration", "0.3", "--out", str(out), "--keys", "off"]
+    result = subprocess.run([*args, "--reset-s", "0.5"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "reset: the rig is at home; episode 2/2 starts in 0.5 s" in result.stdout
+    assert re.search(r"session: 2 episodes kept \(2 unlabelled\), 0 re-recorded", result.stdout), result.stdout
+    assert len(list(out.rglob("*.mcap"))) == 2
+    never = subprocess.run([*args, "--reset-s", "inf"], capture_output=True, text=True, timeout=120)
+    assert never.returncode == 1 and "--reset-s inf waits for the start key" in never.stderr

@@ -124,6 +124,9 @@ class SessionRunner:
         self.describe = describe
         self.stop = stop or threading.Event()  # set by SIGINT/SIGTERM, or by a source that ended
         self.keys = keys
+        if keys is None and math.isinf(config.reset_s) and config.episodes > 1:
+            raise UsageError("--reset-s inf waits for the start key, and this session has no operator keys (stdin is "
+                             "not a terminal, or --keys off): give the reset a number of seconds")
         self.taps = list(taps or [])
         self.results: list[EpisodeResult] = []  # the kept episodes, in order
         self.discarded: list[EpisodeResult] = []
