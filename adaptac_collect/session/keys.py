@@ -2,7 +2,7 @@
 pedal that types a key works too).
 
 `TerminalKeys` puts the terminal in cbreak mode (keys arrive one by one, not echoed; Ctrl-C still interrupts) and a
-thread turns each press into a `KeyAction`; the terminal's settings are restored on `close()`. `KeyBindings` names
+thread turns each press into an action (START_STOP, RERECORD, ...); the terminal's settings are restored on `close()`. `KeyBindings` names
 which key does what, once; `KeyBindings.help()` is the line listed on screen.
 """
 
@@ -54,7 +54,7 @@ class KeyBindings:
 
 
 class TerminalKeys:
-    """Key presses from a terminal file descriptor (default: stdin) as `KeyAction`s; `get(timeout)` returns the next
+    """Key presses from a terminal file descriptor (default: stdin) as actions; `get(timeout)` returns the next
     action or None. Raises `OSError` when `fd` is not a terminal (`is_terminal` tells beforehand)."""
 
     def __init__(self, fd: int | None = None, bindings: KeyBindings | None = None):
