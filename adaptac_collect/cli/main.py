@@ -8,6 +8,7 @@ import sys
 from adaptac_collect.cli.common import (
     EXIT_FAILED,
     EXIT_USAGE,
+    SessionExtras,
     add_session_arguments,
     add_set_argument,
     fail,
@@ -36,11 +37,16 @@ def cmd_record(args) -> int:
     if args.duration is None:  # a sim task runs until its expert is done (at most its step limit)
         args.duration = default_duration_s(args.rig, args.task)
 
-    runner = SessionRunner(build, task=args.task, operator=args.operator, recorder_config=config.recorder,
-                           config=SessionConfig(episodes=args.episodes, duration_s=args.duration, pacing=args.pacing),
-                           out_dir=args.out, output=args.output, quiet=args.quiet,
-                           progress=progress_printer(args.quiet))
-    runner.run()
+    extras = SessionExtras(args)  # operator keys, live view
+    try:
+        runner = SessionRunner(build, task=args.task, operator=args.operator, recorder_config=config.recorder,
+                               config=SessionConfig(episodes=args.episodes, duration_s=args.duration,
+                                                    pacing=args.pacing, reset_s=args.reset_s),
+                               out_dir=args.out, output=args.output, quiet=args.quiet,
+                               progress=progress_printer(args.quiet), keys=extras.keys, taps=extras.taps)
+        runner.run()
+    finally:
+        extras.close()
     return 0
 
 
@@ -144,7 +150,7 @@ def _extension_commands():
     """Sub-commands that live with their packages (retarget, viewer, policy, drivers)."""
     registrars = []
     for module_name in ("adaptac_collect.cli.devices", "adaptac_collect.cli.retarget", "viewer.cli", "viewer.report",
-                        "policy.cli", "policy.evaluate", "policy.lerobot_export"):
+                        "viewer.live", "policy.cli", "policy.evaluate", "policy.lerobot_export"):
         try:
             module = __import__(module_name, fromlist=["register"])
         except ModuleNotFoundError as exc:
