@@ -296,8 +296,11 @@ def test_threaded_close_wakes_a_blocked_reader():
     outcome = []
 
     def blocked_read():
+        # the running rig keeps publishing hand states until close(): read them until a read blocks and close() ends
+        # it (a single read could return a sample published between drain() and close() on a loaded machine)
         try:
-            rig.hand.read_state(120.0)  # far longer than the test waits: only close() can end it in time
+            while True:
+                rig.hand.read_state(120.0)  # far longer than the test waits: only close() can end it in time
         except Exception as exc:  # noqa: BLE001 - the test inspects it
             outcome.append(exc)
 
