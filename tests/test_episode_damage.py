@@ -451,3 +451,23 @@ def test_a_chunk_the_index_does_not_list_is_reported(small_episode, tmp_path):
 def test_the_damage_mode_is_checked(small_episode):
     with pytest.raises(ValueError, match="on_damage"):
         Episode(small_episode[0], on_damage="ignore")
+
+
+@pytest.mark.parametrize("value", [b"demo", b"1.1"], ids=["task", "schema version"])
+def test_a_flipped_bit_in_a_metadata_value_is_reported(sim_episode, tmp_path, value):
+    """The episode metadata (task, schema version, ...) sits outside every chunk: only the data section CRC the
+    writer computes protects it, so a flip inside its strings must make verify() and index say damaged, and a
+    damaged version string must not read as another adaptac's episode."""
+    with Episode(sim_episode) as episode:
+        metadata = {m.name: m for m in episode._summary.metadata_indexes}[schema.METADATA_EPISODE]
+    data = bytearray(sim_episode.read_bytes())
+    record = bytes(data[metadata.offset : metadata.offset + metadata.length])
+    assert record.count(value) == 1
+    data[metadata.offset + record.index(value)] ^= 0x02  # inside the value string, not its length prefix
+    damaged = tmp_path / "metadata_flip.mcap"
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(CorruptEpisodeError, match="CRC"):
+        with Episode(damaged) as episode:
+            episode.verify()
+    row, _ = analyze_file(str(damaged))
+    assert row["status"] == "corrupt" and "adaptac-collect repair" in row["error"]

@@ -227,6 +227,9 @@ class Episode:
             raise CorruptEpisodeError(self.path, f"the episode metadata record is malformed ({exc})") from exc
         major = self.info.schema_version.split(".")[0]
         if major != str(schema.SCHEMA_MAJOR):
+            if self._data_section_crc_fails():  # a flipped bit in the version string, not another adaptac's file
+                raise self._damaged(f"the episode metadata is damaged (schema version reads "
+                                    f"{self.info.schema_version!r} and the data section fails its CRC)")
             raise EpisodeError(
                 self.path,
                 f"episode schema version {self.info.schema_version} is not readable by this adaptac "
@@ -491,19 +494,28 @@ class Episode:
         finally:
             self.damage = saved
         log.read_in_full = {t: counts.get(t, 0) for t in log.expected} | counts
-        if self._layout.data_section_crc:
-            crc = 0
-            self._file.seek(0)
-            remaining = self._layout.data_end
-            while remaining > 0:
-                block = self._file.read(min(remaining, _DATA_CRC_BLOCK_BYTES))
-                crc = integrity.fast_crc32(block, crc)
-                remaining -= len(block)
-            if crc != self._layout.data_section_crc:
-                log.problems.append(f"the data section fails its CRC ({crc:#010x}, the Data End record says "
-                                    f"{self._layout.data_section_crc:#010x}): a metadata, attachment or index record "
-                                    f"is damaged")
+        if self._data_section_crc_fails():
+            log.problems.append(f"the data section fails its CRC (the Data End record says "
+                                f"{self._layout.data_section_crc:#010x}): a metadata, attachment or index record "
+                                f"is damaged")
         return log
+
+    def _data_section_crc_fails(self) -> bool:
+        """Whether the data section's bytes disagree with the CRC in its Data End record (False when the writer
+        computed none). Reads the whole data section: for verify() and for explaining a metadata record that looks
+        wrong, not for every open."""
+        if not self._layout.data_section_crc:
+            return False
+        crc = 0
+        self._file.seek(0)
+        remaining = self._layout.data_end
+        while remaining > 0:
+            block = self._file.read(min(remaining, _DATA_CRC_BLOCK_BYTES))
+            if not block:
+                break
+            crc = integrity.fast_crc32(block, crc)
+            remaining -= len(block)
+        return crc != self._layout.data_section_crc
 
     def _message_index_problem(self, index, found: dict[int, list[tuple[int, int]]]) -> str | None:
         """Why a readable chunk's message index records disagree with its messages (`found`: channel id ->

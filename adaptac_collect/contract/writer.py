@@ -78,8 +78,11 @@ class EpisodeWriter:
             ) from None
         self._stream = os.fdopen(fd, "wb", buffering=1024 * 1024)
         self._config = config
+        # data-section CRC: the metadata records (task, operator, calibration) and the header sit outside any chunk
+        # CRC; without it a flipped bit there passes every check. It runs over the compressed bytes (cheap).
         self._writer = Writer(
-            self._stream, chunk_size=config.chunk_size_bytes, compression=_compression(config.compression)
+            self._stream, chunk_size=config.chunk_size_bytes, compression=_compression(config.compression),
+            enable_data_crcs=True,
         )
         self._writer.start(profile=schema.MCAP_PROFILE, library=f"adaptac {__version__}")
         self._schema_ids: dict[str, int] = {}
