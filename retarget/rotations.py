@@ -8,7 +8,9 @@ Conventions (shared by the episodes, the drivers, the retargeter, the viewer and
   (Zhou et al. 2019); it is decoded by Gram-Schmidt, which scipy does not offer, so it is written out here.
 
 Every function takes batches (..., 3, 3) / (..., 4) where that makes sense. scipy is imported on first use: it costs
-about 0.2 s of start-up that most command-line tools never need.
+about 0.2 s of start-up that most command-line tools never need. The three conversions the viewer and the hand model
+need on every start (roll-pitch-yaw -> matrix, matrix <-> quaternion) are closed forms written in numpy, so that
+`view` never imports scipy; tests/test_rotations.py checks them against scipy.
 """
 
 from __future__ import annotations
@@ -34,9 +36,13 @@ def _from_matrix(matrix):
 
 # ---- roll-pitch-yaw -------------------------------------------------------------------------------------------------
 def rpy_to_matrix(rpy) -> np.ndarray:
-    """URDF roll-pitch-yaw (..., 3) -> (..., 3, 3)."""
+    """URDF roll-pitch-yaw (..., 3) -> (..., 3, 3) = Rz(yaw) Ry(pitch) Rx(roll)."""
     rpy = np.asarray(rpy, dtype=np.float64)
-    return _rotation().from_euler(_URDF_EULER, rpy.reshape(-1, 3)).as_matrix().reshape(rpy.shape[:-1] + (3, 3))
+    (cr, cp, cy), (sr, sp, sy) = np.moveaxis(np.cos(rpy), -1, 0), np.moveaxis(np.sin(rpy), -1, 0)
+    rows = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr]]
+    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def matrix_to_rpy(matrix) -> tuple[float, float, float]:
@@ -53,9 +59,32 @@ def matrix_to_rpy(matrix) -> tuple[float, float, float]:
 
 # ---- quaternions ----------------------------------------------------------------------------------------------------
 def matrix_to_quat_xyzw(matrix) -> np.ndarray:
-    """(..., 3+, 3+) -> (..., 4) unit quaternions (x, y, z, w), w >= 0 (Rerun's order)."""
-    rotation, shape = _from_matrix(matrix)
-    return rotation.as_quat(canonical=True).reshape(shape + (4,))
+    """(..., 3+, 3+) -> (..., 4) unit quaternions (x, y, z, w), w >= 0 (Rerun's order; at w = 0 the first non-zero
+    of x, y, z is positive, as scipy's canonical form). Shepperd's method: each matrix is read from whichever of
+    w, x, y, z is largest, so no component is found by dividing by a small one."""
+    m = np.asarray(matrix, dtype=np.float64)[..., :3, :3]
+    shape = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    diagonal = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=-1)
+    trace = diagonal.sum(axis=-1)
+    choice = np.argmax(np.concatenate([diagonal, trace[:, None]], axis=-1), axis=-1)
+    q = np.empty((len(m), 4))
+    for axis in range(3):  # the largest is x, y or z
+        rows = choice == axis
+        i, j, k = axis, (axis + 1) % 3, (axis + 2) % 3
+        r = m[rows]
+        q[rows, i] = 1.0 - trace[rows] + 2.0 * r[:, i, i]
+        q[rows, j] = r[:, j, i] + r[:, i, j]
+        q[rows, k] = r[:, k, i] + r[:, i, k]
+        q[rows, 3] = r[:, k, j] - r[:, j, k]
+    rows = choice == 3  # the largest is w
+    r = m[rows]
+    q[rows] = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1],
+                        1.0 + trace[rows]], axis=-1)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    first_non_zero = np.take_along_axis(q[:, [3, 0, 1, 2]], np.argmax(q[:, [3, 0, 1, 2]] != 0, axis=-1)[:, None], -1)
+    q *= np.where(first_non_zero < 0, -1.0, 1.0)
+    return q.reshape(shape + (4,))
 
 
 def matrix_to_quat_wxyz(matrix) -> np.ndarray:
@@ -66,8 +95,11 @@ def matrix_to_quat_wxyz(matrix) -> np.ndarray:
 def quat_wxyz_to_matrix(quaternion) -> np.ndarray:
     """(..., 4) quaternions (w, x, y, z), normalised here -> (..., 3, 3)."""
     q = np.asarray(quaternion, dtype=np.float64)
-    xyzw = np.roll(q, -1, axis=-1).reshape(-1, 4)
-    return _rotation().from_quat(xyzw).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def quaternion_angle(q_from, q_to) -> float:

@@ -55,6 +55,17 @@ def saved(sim_episode, tmp_path_factory):
     return out, rrd_rows(out)
 
 
+def test_view_save_loads_neither_pandas_nor_scipy_nor_the_policy_stack(sim_episode, tmp_path):
+    """Start-up is most of a one-shot `view --save` (issue 14): it imports Rerun and the viewer, not the rest."""
+    code = ("import sys; from adaptac_collect.cli.main import main; "
+            f"status = main(['view', {str(sim_episode)!r}, '--save', {str(tmp_path / 'out.rrd')!r}]); "
+            "print('loaded:', *[m for m in ('pandas', 'scipy', 'torch', 'mediapipe', 'mujoco') if m in sys.modules]); "
+            "sys.exit(status)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180, check=True)
+    assert result.stdout.splitlines()[-1] == "loaded:", result.stdout
+    assert (tmp_path / "out.rrd").stat().st_size > 0
+
+
 def _messages(path, trim=None) -> dict[str, list]:
     out: dict[str, list] = {}
     with Episode(path, trim_s=trim) as episode:

@@ -23,8 +23,10 @@ def cmd_view(args) -> int:
     from adaptac_collect.contract.reader import EpisodeError
     from viewer.config import ViewConfig
     from viewer.index import CurationError
+    from viewer.startup import pyarrow_without_pandas
     from viewer.view import ViewError, show
 
+    pyarrow_without_pandas()
     config = _load_config(ViewConfig, args)
     config = dataclasses.replace(config, web_port=args.port, grpc_port=args.grpc_port)
     if args.full_depth:

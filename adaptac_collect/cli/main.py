@@ -104,7 +104,8 @@ def cmd_repair(args) -> int:
 
 
 # ---- parser -------------------------------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The whole parser; given the command line, only the module that owns its command is imported (all without)."""
     parser = argparse.ArgumentParser(
         prog="adaptac-collect",
         description="Record, inspect, repair, retarget, review and replay AdapTac episodes (real or simulated rig).",
@@ -141,16 +142,41 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--delete-original", action="store_true", help="delete the damaged file after a verified repair")
     rep.set_defaults(func=cmd_repair)
 
-    for register in _extension_commands():
+    for register in _extension_commands(_extension_modules(argv)):
         register(sub)
     return parser
 
 
-def _extension_commands():
+# Which module registers each extension sub-command: running one command imports only its module (and the session
+# hooks), so that `view` does not pay for torch, mediapipe or MuJoCo. `--help` and unknown commands load them all.
+# tests/test_viewer_startup.py checks this table against what the modules register.
+EXTENSION_COMMANDS = {
+    "devices": "adaptac_collect.cli.devices", "tactile-zero": "adaptac_collect.cli.devices",
+    "teleop": "adaptac_collect.cli.retarget", "retarget": "adaptac_collect.cli.retarget",
+    "retarget-keypoints": "adaptac_collect.cli.retarget",
+    "view": "viewer.cli", "index": "viewer.cli", "label": "viewer.cli", "trim": "viewer.cli", "ls": "viewer.cli",
+    "review": "viewer.cli", "report": "viewer.cli", "plot-attention": "viewer.report",
+    "train": "policy.cli", "pretrain-tactile": "policy.cli", "run-policy": "policy.cli",
+    "eval": "policy.evaluate", "export-lerobot": "policy.lerobot_export",
+}
+HOOK_MODULES = ("viewer.live",)  # no sub-command: they plug into recording sessions (labeller, live view)
+SESSIONLESS_MODULES = ("viewer.cli", "viewer.report")  # their commands never record: they skip the hook modules
+EXTENSION_MODULES = tuple(dict.fromkeys([*EXTENSION_COMMANDS.values(), *HOOK_MODULES]))
+
+
+def _extension_modules(argv: list[str] | None) -> tuple[str, ...]:
+    """The modules to register for this command line: the one that owns its command, else (or without one) all."""
+    command = next((a for a in argv or () if not a.startswith("-")), None)
+    if command in EXTENSION_COMMANDS:
+        module = EXTENSION_COMMANDS[command]
+        return (module,) if module in SESSIONLESS_MODULES else tuple(dict.fromkeys([module, *HOOK_MODULES]))
+    return EXTENSION_MODULES
+
+
+def _extension_commands(module_names=EXTENSION_MODULES):
     """Sub-commands that live with their packages (retarget, viewer, policy, drivers)."""
     registrars = []
-    for module_name in ("adaptac_collect.cli.devices", "adaptac_collect.cli.retarget", "viewer.cli", "viewer.report",
-                        "viewer.live", "policy.cli", "policy.evaluate", "policy.lerobot_export"):
+    for module_name in module_names:
         try:
             module = __import__(module_name, fromlist=["register"])
         except ModuleNotFoundError as exc:
@@ -162,7 +188,7 @@ def _extension_commands():
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
