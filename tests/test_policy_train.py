@@ -108,6 +108,7 @@ def test_lr_schedule_warms_up_linearly_then_follows_half_a_cosine():
     assert floor(50) == pytest.approx(0.1 + 0.9 * 0.5)
 
 
+@pytest.mark.filterwarnings("ignore:the tactile encoder is random")  # its low tactile lr is the point here
 def test_the_optimizer_follows_the_schedule_in_every_param_group(tmp_path):
     config = tiny_config(tmp_path, steps=8, **{"schedule.warmup_steps": 3, "schedule.min_lr_ratio": 0.0, "optimizer.lr": 1e-3,
                                                "optimizer.tactile_lr": 2e-5})
