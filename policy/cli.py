@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from adaptac_collect.cli.common import add_session_arguments, add_set_argument, fail as _fail
+from adaptac_collect.cli.common import SessionExtras, add_session_arguments, add_set_argument, fail as _fail
 
 
 # ---- train ---------------------------------------------------------------------------------------------------------
@@ -203,15 +203,19 @@ def cmd_run_policy(args) -> int:
     lockstep = args.rig == "sim" and args.pacing != "realtime"
     config = _rig_config(args, policy.hand_side) if args.rig == "sim" else None
     outcomes: list[dict] = []
-    runner = SessionRunner(
-        lambda rollout: _rollout_setup(args, policy, config, rollout, lockstep, outcomes),
-        task=args.task, operator=args.operator,
-        recorder_config=config.recorder if config is not None else _real_recorder_config(),
-        config=SessionConfig(episodes=args.rollouts, duration_s=args.duration, pacing=args.pacing),
-        out_dir=args.out, output=args.output, quiet=args.quiet,
-        describe=lambda setup, path: (f"running {policy.name} from {args.checkpoint} on the {setup.rig.name} rig at "
-                                      f"{args.rate:g} Hz, recording {path}"))
-    episodes = runner.run()
+    extras = SessionExtras(args)  # the live view (`--view`); run-policy takes no operator keys
+    try:
+        runner = SessionRunner(
+            lambda rollout: _rollout_setup(args, policy, config, rollout, lockstep, outcomes),
+            task=args.task, operator=args.operator,
+            recorder_config=config.recorder if config is not None else _real_recorder_config(),
+            config=SessionConfig(episodes=args.rollouts, duration_s=args.duration, pacing=args.pacing),
+            out_dir=args.out, output=args.output, quiet=args.quiet, taps=extras.taps,
+            describe=lambda setup, path: (f"running {policy.name} from {args.checkpoint} on the {setup.rig.name} "
+                                          f"rig at {args.rate:g} Hz, recording {path}"))
+        episodes = runner.run()
+    finally:
+        extras.close()
     results = [_rollout_report(e, o, args.lift_check_cm, args.lift_hold_s) for e, o in zip(episodes, outcomes)]
     if any(r["plans"] == 0 for r in results):
         raise UsageError("the policy never acted (no complete observation arrived); check the devices")

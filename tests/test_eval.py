@@ -74,3 +74,29 @@ def test_eval_end_to_end_on_a_tiny_checkpoint(tiny_checkpoint, tmp_path):
     bad = _cli("eval", "--task", "open_door", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "x"),
                check=False)
     assert bad.returncode != 0 and "unknown sim task 'open_door'" in bad.stderr
+
+
+@pytest.mark.slow
+def test_run_policy_view_shows_the_rollout_live(tiny_checkpoint, tmp_path, monkeypatch):
+    """`run-policy --view`: the live view taps the rollout as it records (saved here through the view's save mode,
+    read back with Rerun's reader): the hand the policy drives is animated in it."""
+    pytest.importorskip("rerun", reason="the live view needs rerun-sdk")
+    import viewer.live
+    from test_viewer_support import rrd_rows
+
+    from adaptac_collect.cli.main import main
+    from viewer import entities as E
+
+    saved = tmp_path / "live"
+    monkeypatch.setattr(viewer.live, "open_live_view",
+                        lambda _mode, *_a, **_k: viewer.live.LiveView(f"save:{saved}", announce=lambda _l: None))
+    out = tmp_path / "rollout.mcap"
+    assert main(["run-policy", "--checkpoint", str(tiny_checkpoint), "--rig", "sim", "--duration", "1.0",
+                 "--output", str(out), "--threads", "1", "--quiet", "--view", "--set", "sim.image_width=96",
+                 "--set", "sim.image_height=72", "--set", "sim.camera_hz=10"]) == 0
+    assert out.exists()
+    rrds = list(saved.glob("*.rrd"))
+    assert len(rrds) == 1
+    temporal, _, _ = rrd_rows(rrds[0])
+    hand_rows = [n for (entity, _column), n in temporal.items() if entity.startswith(E.HAND + "/")]
+    assert hand_rows and min(hand_rows) > 0
