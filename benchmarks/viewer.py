@@ -4,6 +4,7 @@
     python benchmarks/viewer.py --episode EP.mcap     # reuse an episode
     python benchmarks/viewer.py --depth-encoding png  # record the episode with 16-bit PNG depth
     python benchmarks/viewer.py --compare-tree DIR    # also time `view` from another checkout (before/after)
+    python benchmarks/viewer.py --goal-only           # only convert and `view` (shorter rounds: less load drift)
 
 Goal (issue 14): `adaptac-collect view EP --save out.rrd` no slower than twice `rerun mcap convert EP -o out.rrd`,
 wall time of whole processes, on a 2-core machine. Runs alternate between the tools so that background load hits all
@@ -84,6 +85,8 @@ def main() -> None:
     parser.add_argument("--compare-tree", type=Path,
                         help="another adaptac checkout (e.g. `git worktree add /tmp/before HEAD~3`) whose `view` is "
                              "timed in the same alternation: before/after in one run")
+    parser.add_argument("--goal-only", action="store_true",
+                        help="time only convert and `view` (and --compare-tree): no --full-depth or in-process rows")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -104,9 +107,11 @@ def main() -> None:
             runs.setdefault("convert", []).append(timed([rerun, "mcap", "convert", str(episode), "-o",
                                                          str(outputs["convert"])]))
             runs.setdefault("view", []).append(timed([*adaptac, str(outputs["view"])]))
-            runs.setdefault("view --full-depth", []).append(timed([*adaptac, str(outputs["view --full-depth"]),
-                                                                   "--full-depth"]))
-            runs.setdefault("view (in-process)", []).append(in_process(episode, outputs["view (in-process)"], False))
+            if not args.goal_only:
+                runs.setdefault("view --full-depth", []).append(timed([*adaptac, str(outputs["view --full-depth"]),
+                                                                       "--full-depth"]))
+                runs.setdefault("view (in-process)", []).append(in_process(episode, outputs["view (in-process)"],
+                                                                           False))
             if args.compare_tree is not None:
                 tree = args.compare_tree.resolve()  # run from it: `python -m` puts the working folder first
                 runs.setdefault("view (--compare-tree)", []).append(timed(
@@ -133,7 +138,8 @@ def main() -> None:
             print(f"goal: {name} <= {GOAL_SECONDS:g} s: {wall:.2f} s {'PASS' if wall <= GOAL_SECONDS else 'FAIL'}; "
                   f"<= {GOAL_RATIO_TO_CONVERT:g} x convert: {wall / convert_wall:.2f} x "
                   f"{'PASS' if wall <= GOAL_RATIO_TO_CONVERT * convert_wall else 'FAIL'}")
-        print("(`view` includes ~0.5 s of Python start-up and imports that the native convert does not pay)")
+        print("(`view` includes ~0.6 s of Python start-up and imports that the native convert does not pay: "
+              "`python -X importtime -m adaptac_collect.cli view EP --save out.rrd` itemises them)")
 
 
 if __name__ == "__main__":
