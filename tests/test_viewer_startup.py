@@ -31,6 +31,7 @@ def test_a_command_line_builds_the_parser_of_its_command_and_the_session_hooks_o
                                                                         if m == "viewer.cli"}
     assert _commands(build_parser(["record", "--rig", "sim"])) == _commands(build_parser())
     assert _commands(build_parser(["--help"])) == _commands(build_parser())
+    assert _commands(build_parser(["-h", "view"])) == _commands(build_parser())  # the top-level help lists them all
 
 
 def test_commands_that_record_still_get_the_session_hooks():

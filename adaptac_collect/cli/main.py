@@ -165,9 +165,12 @@ EXTENSION_MODULES = tuple(dict.fromkeys([*EXTENSION_COMMANDS.values(), *HOOK_MOD
 
 
 def _extension_modules(argv: list[str] | None) -> tuple[str, ...]:
-    """The modules to register for this command line: the one that owns its command, else (or without one) all."""
-    command = next((a for a in argv or () if not a.startswith("-")), None)
-    if command in EXTENSION_COMMANDS:
+    """The modules to register for this command line: the one that owns its command, else (or without one, or with
+    an option before it, such as `-h view`) all of them."""
+    argv = list(argv or ())
+    position = next((i for i, a in enumerate(argv) if not a.startswith("-")), None)
+    command = argv[position] if position is not None else None
+    if command in EXTENSION_COMMANDS and position == 0:
         module = EXTENSION_COMMANDS[command]
         return (module,) if module in SESSIONLESS_MODULES else tuple(dict.fromkeys([module, *HOOK_MODULES]))
     return EXTENSION_MODULES
