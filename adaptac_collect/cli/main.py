@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 
 from adaptac_collect.cli.common import (
@@ -191,12 +192,17 @@ def _extension_commands(module_names=EXTENSION_MODULES):
 
 
 def main(argv: list[str] | None = None) -> int:
+    entry_point = argv is None  # called with the process's own command line: the process ends when this returns
     parser = build_parser(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
-    return run_command(args.func, args)
+    status = run_command(args.func, args)
+    if entry_point:
+        # the interpreter's teardown then need not walk every object for cycles (0.1 s after `view --save`)
+        gc.freeze()
+    return status
 
 
 if __name__ == "__main__":
