@@ -109,9 +109,10 @@ def decode_depth(message) -> np.ndarray:
     if message.encoding != schema.DEPTH_ENCODING:
         raise DecodeError(f"depth encoding {message.encoding!r}, expected {schema.DEPTH_ENCODING}")
     expected = message.height * message.step
-    if len(message.data) != expected:
-        raise DecodeError(f"depth image holds {len(message.data)} bytes, expected {expected}")
-    return np.frombuffer(message.data, np.uint16).reshape(message.height, message.step // 2)[:, : message.width]
+    data = message.data  # protobuf copies a bytes field on every access: take it once
+    if len(data) != expected:
+        raise DecodeError(f"depth image holds {len(data)} bytes, expected {expected}")
+    return np.frombuffer(data, np.uint16).reshape(message.height, message.step // 2)[:, : message.width]
 
 
 def calibration_message(intrinsics: CameraIntrinsics, time_ns: int, frame_id: str):
