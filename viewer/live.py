@@ -13,6 +13,7 @@ thinned to `camera_rate_hz` and the 100 Hz streams to `stream_rate_hz` when offe
 
 from __future__ import annotations
 
+import importlib
 import os
 import queue
 import threading
@@ -25,6 +26,8 @@ import numpy as np
 
 from adaptac_collect.contract import schema
 
+_VIEW_THREAD_MODULES = ("rerun", "viewer.blueprint", "viewer.camera_stream", "viewer.entities", "viewer.episode_log",
+                        "viewer.hand", "viewer.prepare", "viewer.scene_log", "viewer.topic_logs")
 LIVE_MODES = ("native", "web")  # --view; "save:DIR" writes one .rrd per episode (tests, benchmarks)
 _BEGIN, _END, _CLOSE = "begin", "end", "close"
 # What the live view draws (besides camera colour), and which of those come too fast for a person to need them all.
@@ -125,6 +128,12 @@ class LiveView:
 
     def __init__(self, mode: str, config: LiveViewConfig = LiveViewConfig(), view_config=None, announce=print):
         from viewer.config import ViewConfig
+
+        # Import, here on the caller's thread before recording starts, every module the view thread will use:
+        # an import on the view thread mid-recording holds the GIL in long C calls (unmarshalling, module set-up)
+        # and delays the recorder's device loops' stamps (a 50-70 ms stall at the first flush, BENCHMARKS.md).
+        for module in _VIEW_THREAD_MODULES:
+            importlib.import_module(module)
 
         self.config = config
         self.view_config = view_config or ViewConfig()
