@@ -28,13 +28,19 @@ def test_faulty_devices_raise_drop_gap_skew_nan_saturation_and_tracking_flags(tm
 
     path = record(tmp_path / "dataset" / "faulty.mcap", "synthetic", 2.5, patch=patch)
     with Episode(path) as episode:
-        flags = _flags(analyze(episode))
+        analysis = analyze(episode)
+        flags = _flags(analysis)
+        hands = [s.message for s in episode.messages("/operator/hand")]
     assert tactile.dropped > 0
     assert f"{tactile.dropped} samples dropped (/tactile {tactile.dropped})" in flags["dropped_frames"][0]
     assert any(d.startswith("/tactile: no message for") for d in flags["stream_gap"])
     assert "hold NaN" in flags["tactile_nan"][0] and "index_tip" in flags["tactile_nan"][0]  # pad 2
     assert "normal >= 25.4 N" in flags["tactile_saturation"][0]
-    assert "hand not tracked in 50%" in flags["tracking_loss"][0]
+    # every other frame is lost: half the frames, give or take the odd one (the frame count is wall-clock)
+    lost = sum(not h.tracked for h in hands)
+    assert abs(lost - len(hands) / 2) <= 0.5 and len(hands) > 20
+    assert analysis.tracking_loss_ratio == pytest.approx(lost / len(hands))
+    assert f"hand not tracked in {lost / len(hands):.0%} of /operator/hand frames" in flags["tracking_loss"][0]
     # after the stall the sensor delivers its backlog: samples received ~0.5 s after their device stamp
     assert any(d.startswith("/tactile: host receive - device stamp up to") for d in flags["excessive_skew"])
     assert not {"idle_start", "idle_end", "too_short", "incomplete", "no_motion"} & set(flags)
