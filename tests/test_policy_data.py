@@ -607,3 +607,19 @@ def test_voxelize_first_keeps_each_voxels_first_point_and_mean_averages():
         assert np.array_equal(xyz_first[k], points[members[0]]) and np.array_equal(rgb_first[k], colors[members[0]])
     with pytest.raises(ValueError, match="reduce"):
         voxelize(points, colors, 0.02, reduce="median")
+
+
+def test_cloud_features_normalise_colour_as_imagenet_does():
+    from policy.data.cloud import cloud_features
+
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(-0.5, 0.5, (257, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (257, 3)).astype(np.uint8)
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    feats = cloud_features(xyz, rgb, True, mean, std)
+    assert feats.shape == (257, 6) and feats.dtype == np.float32 and feats.flags.c_contiguous
+    assert np.array_equal(feats[:, :3], xyz)
+    np.testing.assert_allclose(feats[:, 3:], (rgb / 255.0 - np.array(mean)) / np.array(std), rtol=1e-5, atol=1e-6)
+    # uint8 and float32 colours of the same values give the same features (augmented colours are float32)
+    assert np.array_equal(feats, cloud_features(xyz, rgb.astype(np.float32), True, mean, std))
+    assert np.array_equal(cloud_features(xyz, None, False, mean, std), xyz)
