@@ -6,6 +6,8 @@ copies, never the recording's messages."""
 from __future__ import annotations
 
 import collections
+import sys
+import threading
 import time
 
 import pytest
@@ -108,3 +110,29 @@ def test_a_view_that_cannot_keep_up_drops_its_own_copies_only(tmp_path):
         tactile = episode.topics()[schema.TOPIC_TACTILE].count
     assert tactile == SECONDS * 100  # lockstep: every tactile frame recorded
     assert view.dropped > 0 and view.shown == 0
+
+
+class _ImportWatch:
+    """A meta-path finder that notes every module a given thread imports (and finds nothing itself)."""
+
+    def __init__(self, thread_name: str):
+        self.thread_name, self.imported = thread_name, []
+
+    def find_spec(self, name, path=None, target=None):
+        if threading.current_thread().name == self.thread_name:
+            self.imported.append(name)
+        return None
+
+
+def test_the_view_thread_imports_nothing_while_recording(tmp_path):
+    """An import (or a library's first-use set-up) on the view thread holds the GIL in long C calls and stalls the
+    recorder's device loops: 40-90 ms at the first flush before it was moved before recording (BENCHMARKS.md)."""
+    watch = _ImportWatch("live-view")
+    sys.meta_path.insert(0, watch)
+    try:
+        view = LiveView(f"save:{tmp_path / 'rrd'}", announce=lambda _line: None)
+        record_with_view(tmp_path, view)
+    finally:
+        sys.meta_path.remove(watch)
+    assert view.error is None and view.shown > 0
+    assert watch.imported == []

@@ -123,6 +123,46 @@ class _Sink:
             self.announce(f"live view: http://localhost:{cfg.web_port}/?url={urllib.parse.quote(self.url, safe='')}")
 
 
+def _warm_up_rerun() -> None:
+    """Build and log, once, every kind of Rerun data the view thread sends, into a recording that goes nowhere.
+
+    The first conversion of each kind runs lazy imports and one-time set-up inside rerun and pyarrow (pyarrow's
+    first numpy conversion imports pandas: 0.3-0.9 s on 2 cores, all of it holding the GIL). Done here, on the
+    caller's thread before recording starts, none of it lands in the view thread's first flush, which otherwise
+    stalled the recorder's device loops by 40-90 ms (BENCHMARKS.md, "Recorder with the live view on")."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id="adaptac-warm-up")
+    sink = rec.memory_recording()  # keeps the data in this process: nothing is spawned, served or written
+    ns = np.array([0, 1_000_000], dtype=np.int64)
+    times = [rr.TimeColumn("t", timestamp=ns.astype("datetime64[ns]")),
+             rr.TimeColumn("d", duration=ns.astype("timedelta64[ns]"))]
+    xyz, quat = np.zeros((2, 3), np.float32), np.tile(np.array([0, 0, 0, 1], np.float32), (2, 1))
+    for archetype in (rr.ViewCoordinates.RIGHT_HAND_Z_UP, rr.TransformAxes3D(0.1),
+                      rr.Transform3D(translation=xyz[0], quaternion=quat[0]),
+                      rr.Pinhole(image_from_camera=np.eye(3), resolution=[2, 2], camera_xyz=rr.ViewCoordinates.RDF),
+                      rr.Boxes3D(half_sizes=xyz + 1, centers=xyz, quaternions=quat, colors=[(1, 2, 3)] * 2),
+                      rr.Cylinders3D(lengths=[1.0], radii=[1.0], centers=xyz[:1], quaternions=quat[:1]),
+                      rr.Ellipsoids3D(half_sizes=xyz[:1] + 1, centers=xyz[:1], quaternions=quat[:1]),
+                      rr.Arrows3D.from_fields(colors=[(1, 2, 3)], radii=0.01), rr.Points3D.from_fields(radii=0.01),
+                      rr.Points2D.from_fields(radii=1.0, show_labels=False), rr.SeriesLines(names=["a"]),
+                      rr.EncodedImage.from_fields(media_type="image/jpeg"), rr.TextDocument("warm-up"),
+                      rr.LineStrips3D([xyz]),
+                      rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(id=0, label="a"),
+                                                                keypoint_connections=[(0, 1)])])):
+        rec.log("warm_up", archetype, static=True)
+    for columns in (rr.Transform3D.columns(translation=xyz, quaternion=quat),
+                    rr.Scalars.columns(scalars=np.zeros((2, 2))),
+                    rr.Image.columns(buffer=np.zeros((2, 12), np.uint8)),
+                    rr.Arrows3D.columns(vectors=xyz, origins=xyz).partition([1, 1]),
+                    rr.Points3D.columns(positions=xyz).partition([1, 1]),
+                    rr.Points2D.columns(positions=xyz[:, :2]).partition([1, 1]),
+                    rr.EncodedImage.columns(blob=[b"\xff", b"\xff"])):
+        rec.send_columns("warm_up", times, columns)
+    rec.flush()
+    sink.drain_as_bytes()  # taken and dropped here: a sink dropped with data in it warns
+
+
 class LiveView:
     """A `MessageTap` (adaptac_collect.session.hooks) that shows each episode of a session live in Rerun."""
 
@@ -134,6 +174,7 @@ class LiveView:
         # and delays the recorder's device loops' stamps (a 50-70 ms stall at the first flush, BENCHMARKS.md).
         for module in _VIEW_THREAD_MODULES:
             importlib.import_module(module)
+        _warm_up_rerun()
 
         self.config = config
         self.view_config = view_config or ViewConfig()
