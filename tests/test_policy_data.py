@@ -607,3 +607,68 @@ def test_voxelize_first_keeps_each_voxels_first_point_and_mean_averages():
         assert np.array_equal(xyz_first[k], points[members[0]]) and np.array_equal(rgb_first[k], colors[members[0]])
     with pytest.raises(ValueError, match="reduce"):
         voxelize(points, colors, 0.02, reduce="median")
+
+
+def test_cloud_features_normalise_colour_as_imagenet_does():
+    from policy.data.cloud import cloud_features
+
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(-0.5, 0.5, (257, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (257, 3)).astype(np.uint8)
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    feats = cloud_features(xyz, rgb, True, mean, std)
+    assert feats.shape == (257, 6) and feats.dtype == np.float32 and feats.flags.c_contiguous
+    assert np.array_equal(feats[:, :3], xyz)
+    np.testing.assert_allclose(feats[:, 3:], (rgb / 255.0 - np.array(mean)) / np.array(std), rtol=1e-5, atol=1e-6)
+    # uint8 and float32 colours of the same values give the same features (augmented colours are float32)
+    assert np.array_equal(feats, cloud_features(xyz, rgb.astype(np.float32), True, mean, std))
+    assert np.array_equal(cloud_features(xyz, None, False, mean, std), xyz)
+
+
+_PAGE_FAULTS_PER_SAMPLE = """
+import resource, sys
+import numpy as np
+from policy.data.allocator import retain_freed_memory
+if sys.argv[1] == "tuned" and not retain_freed_memory():
+    print("not-glibc"); raise SystemExit
+def sample():  # an augmented sample's pattern: a few sub-MB temporaries alive together, all freed at the end
+    temporaries = [np.ones(40_000, np.float64) for _ in range(8)]
+    return sum(float(t[::4096].sum()) for t in temporaries)
+for _ in range(5):
+    sample()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    sample()
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50)
+"""
+
+
+class _WorkerProbe(torch.utils.data.Dataset):
+    def __len__(self):
+        return 1
+
+    def __getitem__(self, i):
+        from policy.data.allocator import retain_freed_memory_in_worker
+
+        return retain_freed_memory_in_worker()
+
+
+def test_dataloader_workers_keep_freed_memory_instead_of_faulting_it_back_in():
+    import subprocess
+    import sys
+
+    from policy.data.allocator import retain_freed_memory_in_worker
+
+    def faults(mode: str) -> str:
+        return subprocess.run([sys.executable, "-c", _PAGE_FAULTS_PER_SAMPLE, mode], capture_output=True, text=True,
+                              check=True, cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+
+    tuned = faults("tuned")
+    if tuned == "not-glibc":
+        pytest.skip("the C library is not glibc: its allocator is left as it is")
+    default = float(faults("default"))
+    assert default > 100  # glibc hands the freed heap top back and faults it in again every sample
+    assert float(tuned) < default / 20
+    assert retain_freed_memory_in_worker() is False  # the training process's allocator is not changed
+    loader = torch.utils.data.DataLoader(_WorkerProbe(), num_workers=1, batch_size=None)
+    assert list(loader) == [True]

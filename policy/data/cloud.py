@@ -19,7 +19,6 @@ import torch
 # came from: about 10x faster than np.unique(return_inverse=True), which matters for per-sample re-voxelisation.
 _KEY_BITS = 15
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
-_KEY_MASK = (1 << _KEY_BITS) - 1
 _INDEX_BITS = 18
 _INDEX_MASK = (1 << _INDEX_BITS) - 1
 
@@ -120,14 +119,6 @@ def voxel_keys(coords: np.ndarray) -> np.ndarray:
     return keys
 
 
-def keys_to_coords(keys: np.ndarray) -> np.ndarray:
-    out = np.empty((len(keys), 3), dtype=np.int32)
-    out[:, 0] = ((keys >> (2 * _KEY_BITS)) & _KEY_MASK) - _KEY_OFFSET
-    out[:, 1] = ((keys >> _KEY_BITS) & _KEY_MASK) - _KEY_OFFSET
-    out[:, 2] = (keys & _KEY_MASK) - _KEY_OFFSET
-    return out
-
-
 def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, reduce: str = "mean"):
     """Points (N, 3) m (+ colours (N, 3), any dtype) -> (coords (M, 3) int32 sorted unique, xyz (M, 3) float32,
     colour (M, 3) float32 or None, points per voxel (M,) int64).
@@ -146,10 +137,11 @@ def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, r
         return np.zeros((0, 3), np.int32), empty, (None if colors is None else empty.copy()), np.zeros(0, np.int64)
     if not np.isfinite(points).all():
         raise ValueError("points contain non-finite values; drop invalid depth pixels before voxelising")
-    grid = np.floor(points / np.float32(voxel_size)).astype(np.int64)
-    if grid.max() >= _KEY_OFFSET or grid.min() < -_KEY_OFFSET:
+    cells = np.floor(points / np.float32(voxel_size))
+    if cells.max() >= _KEY_OFFSET or cells.min() < -_KEY_OFFSET:
         raise ValueError(f"a point lies {_KEY_OFFSET} or more voxels from the camera; crop the cloud to the "
                          "workspace first")
+    grid = cells.astype(np.int32)
     keys = voxel_keys(grid)
     if n <= _INDEX_MASK:
         packed = np.sort((keys << _INDEX_BITS) | np.arange(n, dtype=np.int64))
@@ -160,10 +152,14 @@ def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, r
     first = np.concatenate([[True], keys[1:] != keys[:-1]])
     starts = np.flatnonzero(first)
     counts = np.diff(np.append(starts, n))
+    # (key, index) pairs sort by index within a voxel, so order[starts] is each voxel's first input point. Rows are
+    # gathered with np.take(axis=0), which copies whole rows (~6x faster than fancy indexing of (N, 3) arrays), and
+    # the coordinates are the kept points' own cells (no decoding of the keys).
+    kept = order[starts]
+    coords = np.take(grid, kept, axis=0)
     if reduce == "first":
-        kept = order[starts]  # (key, index) pairs sort by index within a voxel: its first input point
-        xyz = np.asarray(points[kept], dtype=np.float32)
-        return keys_to_coords(keys[starts]), xyz, (None if colors is None else colors[kept].astype(np.float32)), counts
+        xyz = np.take(points, kept, axis=0).astype(np.float32, copy=False)
+        return coords, xyz, (None if colors is None else np.take(colors, kept, axis=0).astype(np.float32)), counts
     # Per-voxel means without gathering the rows into sorted order: each point's voxel rank (scattered back to the
     # input order) drives one index_add over (point, channel) rows, xyz and colour together. A 4x4 transform of 30k
     # points is a fraction of a millisecond; the gather + np.add.reduceat over strided (N, 3) rows this replaces
@@ -175,7 +171,7 @@ def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, r
     sums.index_add_(0, torch.from_numpy(rank), torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32)))
     means = sums.numpy() / counts[:, None].astype(np.float32)
     xyz, rgb = means[:, :3], (None if colors is None else means[:, 3:])
-    return keys_to_coords(keys[starts]), xyz, rgb, counts
+    return coords, xyz, rgb, counts
 
 
 def cloud_from_rgbd(
@@ -203,11 +199,14 @@ def cloud_features(xyz: np.ndarray, rgb: np.ndarray | None, use_color: bool, col
     """Sparse-encoder input features: xyz in metres (C=3), or xyz + ImageNet-normalised rgb (C=6)."""
     if not use_color:
         return np.ascontiguousarray(xyz, dtype=np.float32)
-    # (rgb / 255 - mean) / std as one multiply-add written into the output's colour columns.
+    # (rgb / 255 - mean) / std as one multiply and one add per colour column, written into the output. Column by
+    # column: a broadcast over (M, 3) rows runs numpy's inner loop 3 elements at a time, ~4x slower (issue 11).
     std = np.asarray(color_std, np.float32)
     scale, offset = np.float32(1.0 / 255.0) / std, -np.asarray(color_mean, np.float32) / std
     out = np.empty((len(xyz), 6), dtype=np.float32)
     out[:, :3] = xyz
-    np.multiply(rgb, scale, out=out[:, 3:], casting="unsafe")
-    out[:, 3:] += offset
+    for channel in range(3):
+        column = out[:, 3 + channel]
+        np.multiply(rgb[:, channel], scale[channel], out=column, casting="unsafe")
+        column += offset[channel]
     return out

@@ -49,6 +49,7 @@ from torch.utils.data import Dataset
 
 from adaptac_collect.contract.reader import Episode, EpisodeError
 from policy.data import augment as aug
+from policy.data.allocator import retain_freed_memory_in_worker
 from policy.data.cache import ArrayFile, CacheFileError, cache_path, episode_key, write_arrays
 from policy.data.cloud import cloud_features, voxelize
 from policy.data.extract import CACHE_ARRAYS, EpisodeDataError, decode_cloud_xyz, extract_episode, hand_model
@@ -350,6 +351,7 @@ class PolicyDataset(Dataset):
         coords, rgb = f["cloud_coords"][start:stop], f["cloud_rgb"][start:stop]
         xyz = decode_cloud_xyz(coords, f["cloud_subvoxel"][start:stop], cfg.voxel_size_m)
         if self.augment:
+            retain_freed_memory_in_worker()  # a worker page-faulted its freed temporaries back in every sample
             rng = self._generator()
             centroid = None
             if cfg.augmentation.rotation_center == "centroid":
