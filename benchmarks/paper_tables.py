@@ -5,6 +5,8 @@ every row's policy trained on them, evaluated closed loop on placements no demon
     python benchmarks/paper_tables.py --tables main ffpg --seeds 0 1 2 # rows averaged over three training seeds
     python benchmarks/paper_tables.py --mode gpu --nproc 8             # full-size configs, training under torchrun
     python benchmarks/paper_tables.py --dry-run                        # the plan: what would run, what is done
+    python benchmarks/paper_tables.py --threads 1 & python benchmarks/paper_tables.py --threads 1 --reverse
+                                                                       # one run per core on the same --work
 
 Tables (paper section EXPERIMENTS): main (RISE, 3DTacDex-P, FoAR, Ours on Open Box, Reorientation, Flip), fusion
 (Ours w/o FFPG & FGAF, Ours w/o FFPG, Ours), ffpg (the four force-prediction/guidance variants on Flip, with AEL),
@@ -13,7 +15,9 @@ generalization (Ours on 5 unseen objects x 4 poses per task, configs/paper/unsee
 Everything goes through the CLI, as a user would run it: `record --rig sim --task T --episodes N` + `index` (the
 experts' task check labels the demonstrations), `adaptac-train` (or `torchrun -m policy.train`) per (variant, task,
 seed), `adaptac-collect eval` per row. Each step's product is kept under --work (demonstrations, checkpoints, one
-result JSON per row and seed): an interrupted run continues where it stopped. The tables go to
+result JSON per row and seed): an interrupted run continues where it stopped. Several runs may share one --work
+(one per core, the second with --reverse): a row another run holds is put off to the end (then waited for, and
+found done), and one task's demonstrations are recorded by one run while the others wait. The tables go to
 --work/paper_tables.md (our success rate with its 95 % Wilson interval, the paper's beside it) and
 --work/paper_tables.png.
 
@@ -25,7 +29,9 @@ gpu_sim.yaml (640 x 480 at 30 Hz), training on --nproc GPUs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import subprocess
@@ -145,8 +151,46 @@ class Runner:
         if proc.returncode != 0:
             raise SystemExit(f"failed: {' '.join(command)}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
 
+    @contextlib.contextmanager
+    def lock(self, name: str, wait: bool = True):
+        """An exclusive lock shared by the runs on this --work (released when the process dies): yields False when
+        `wait` is off and another run holds it."""
+        if self.args.dry_run:
+            yield True
+            return
+        folder = self.work / "locks"
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(folder / f"{name}.lock", "w") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+            except BlockingIOError:
+                yield False
+                return
+            try:
+                yield True
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def run_rows(self, rows: list[Row]) -> None:
+        """Every row, in order; a row another run on this --work holds is put off to the end, then waited for."""
+        deferred = []
+        for row in rows:
+            with self.lock(row.key, wait=False) as mine:
+                if mine:
+                    self.evaluate(row)
+                else:
+                    self.log(f"{row.key}: another run has it; back to it at the end")
+                    deferred.append(row)
+        for row in deferred:
+            with self.lock(row.key):
+                self.evaluate(row)
+
     # ---- the steps, each skipped when its product exists ----------------------------------------------------
     def demonstrations(self, task: str) -> Path:
+        with self.lock(f"demos__{task}"):  # one run records a task's demonstrations; the others wait and count
+            return self._demonstrations(task)
+
+    def _demonstrations(self, task: str) -> Path:
         root = self.work / "demos"
         folder = root / task
         have = len(list(folder.glob("*.mcap"))) if folder.is_dir() else 0
@@ -330,13 +374,14 @@ def main(argv=None) -> int:
     parser.add_argument("--nproc", type=int, default=1, help="gpu: processes per node under torchrun")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     parser.add_argument("--dry-run", action="store_true", help="print the plan; run nothing")
+    parser.add_argument("--reverse", action="store_true",
+                        help="take the rows from the end of the plan (a second run on the same --work, one per core)")
     args = parser.parse_args(argv)
     runner = Runner(args, MODES[args.mode])
     rows = plan(args.tables, args.seeds, args.tasks)
     started = time.perf_counter()
     runner.log(f"{len(rows)} rows ({args.mode}); work folder {runner.work}")
-    for row in rows:
-        runner.evaluate(row)
+    runner.run_rows(rows[::-1] if args.reverse else rows)
     if args.dry_run:
         return 0
     results = load_results(runner.work)

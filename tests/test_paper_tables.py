@@ -66,3 +66,32 @@ def test_every_unseen_object_is_a_valid_scene_of_its_task(task):
                 assert task_object.goal(rig, task_object.object_state(rig))[0] is False  # the start is no success
         names.add(str(spec))
     assert len(names) == 5
+
+
+def test_runs_sharing_a_work_folder_put_off_a_row_another_run_holds(tmp_path):
+    """One run per core on the same --work: a row held by another run (its lock file taken) is done last."""
+    import argparse
+    import fcntl
+
+    args = argparse.Namespace(work=str(tmp_path), demos=None, trials=None, dry_run=False)
+    runner = paper_tables.Runner(args, paper_tables.MODES["cpu"])
+    rows = paper_tables.plan(["main"], seeds=[0], tasks=["open_box"])
+    done: list[str] = []
+    runner.evaluate = lambda row: done.append(row.key)
+    held = rows[0].key
+    (tmp_path / "locks").mkdir()
+    with open(tmp_path / "locks" / f"{held}.lock", "w") as other_run:
+        fcntl.flock(other_run, fcntl.LOCK_EX)
+        import threading
+
+        worker = threading.Thread(target=runner.run_rows, args=(rows,))
+        worker.start()
+        for _ in range(3000):  # the other rows go on while the held one waits (no wall-clock goal: a guard)
+            if len(done) == len(rows) - 1:
+                break
+            worker.join(0.01)
+        assert len(done) == len(rows) - 1, f"rows stopped behind the held one: {done}"
+        assert held not in done  # the other run still has it: waited for at the end, not run twice at once
+        fcntl.flock(other_run, fcntl.LOCK_UN)
+    worker.join(10)
+    assert done == [r.key for r in rows[1:]] + [held]
