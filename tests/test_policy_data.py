@@ -672,3 +672,28 @@ def test_dataloader_workers_keep_freed_memory_instead_of_faulting_it_back_in():
     assert retain_freed_memory_in_worker() is False  # the training process's allocator is not changed
     loader = torch.utils.data.DataLoader(_WorkerProbe(), num_workers=1, batch_size=None)
     assert list(loader) == [True]
+
+
+def test_colour_jitter_and_point_transform_match_their_plain_formulas_bit_for_bit():
+    rng = np.random.default_rng(6)
+    rgb = rng.integers(0, 256, (3001, 3)).astype(np.uint8)
+    config = AugmentationConfig(enabled=True, color_jitter_probability=1.0, brightness=0.9, contrast=0.9)
+    luma = np.array([0.299, 0.587, 0.114], np.float32)
+    clipped = set()
+    for seed in range(20):  # factors up to 1.9: both ends of the clip are hit
+        factors = np.random.default_rng(seed)
+        factors.random()
+        b, c, s = (factors.uniform(max(0.0, 1 - x), 1 + x) for x in (0.9, 0.9, config.saturation))
+        expected = np.clip(rgb.astype(np.float32) * b, 0, 255)  # torchvision's ColorJitter order, pass by pass
+        mean_gray = float((expected @ luma).mean())
+        expected = np.clip((expected - mean_gray) * c + mean_gray, 0, 255)
+        gray = (expected @ luma)[:, None]
+        expected = np.clip((expected - gray) * s + gray, 0, 255)
+        jittered = aug.jitter_colors(np.random.default_rng(seed), rgb, config)
+        assert jittered.dtype == np.float32 and np.array_equal(jittered, expected)
+        clipped |= {value for value in (0, 255) if (expected == value).any()}
+    assert clipped == {0, 255}
+    points = rng.uniform(-1, 1, (3001, 3)).astype(np.float32)
+    transform = aug.sample_transform(rng, config)
+    expected = points @ transform[:3, :3].astype(np.float32).T + transform[:3, 3].astype(np.float32)
+    assert np.array_equal(aug.transform_points(transform, points), expected)

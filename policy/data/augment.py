@@ -45,7 +45,12 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N, 3) -> (N, 3) float32."""
     r = transform[:3, :3].astype(np.float32)
     t = transform[:3, 3].astype(np.float32)
-    return points.astype(np.float32, copy=False) @ r.T + t
+    out = points.astype(np.float32, copy=False) @ r.T
+    # The translation column by column: a (3,) broadcast over (N, 3) rows runs numpy's inner loop 3 elements at a
+    # time and took twice as long as the matrix product (issue 11).
+    for axis in range(3):
+        out[:, axis] += t[axis]
+    return out
 
 
 def transform_poses(transform: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -68,8 +73,19 @@ def jitter_colors(rng: np.random.Generator, rgb: np.ndarray, config: Augmentatio
     b = rng.uniform(max(0.0, 1 - config.brightness), 1 + config.brightness)
     c = rng.uniform(max(0.0, 1 - config.contrast), 1 + config.contrast)
     s = rng.uniform(max(0.0, 1 - config.saturation), 1 + config.saturation)
-    rgb = np.clip(rgb * b, 0, 255)
-    mean_gray = float((rgb @ luma_weights).mean())
-    rgb = np.clip((rgb - mean_gray) * c + mean_gray, 0, 255)
-    gray = (rgb @ luma_weights)[:, None]
-    return np.clip((rgb - gray) * s + gray, 0, 255)
+    # In place, and the per-point grey broadcast column by column (same float32 operations, so the same colours as
+    # the three-pass form; a broadcast of (N, 1) over (N, 3) runs numpy's inner loop 3 elements at a time).
+    np.multiply(rgb, np.float32(b), out=rgb)
+    np.clip(rgb, 0, 255, out=rgb)
+    mean_gray = np.float32((rgb @ luma_weights).mean())
+    rgb -= mean_gray
+    rgb *= np.float32(c)
+    rgb += mean_gray
+    np.clip(rgb, 0, 255, out=rgb)
+    gray = rgb @ luma_weights
+    for channel in range(3):
+        column = rgb[:, channel]
+        column -= gray
+        column *= np.float32(s)
+        column += gray
+    return np.clip(rgb, 0, 255, out=rgb)

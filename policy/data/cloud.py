@@ -19,6 +19,7 @@ import torch
 # came from: about 10x faster than np.unique(return_inverse=True), which matters for per-sample re-voxelisation.
 _KEY_BITS = 15
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
+_KEY_PLACE_VALUES = np.array([2.0 ** (2 * _KEY_BITS), 2.0 ** _KEY_BITS, 1.0])
 _INDEX_BITS = 18
 _INDEX_MASK = (1 << _INDEX_BITS) - 1
 
@@ -109,14 +110,12 @@ def depth_to_points(depth: np.ndarray, camera: PinholeCamera, workspace_min=None
     return points, index
 
 
-def voxel_keys(coords: np.ndarray) -> np.ndarray:
-    """(N, 3) integer voxel coordinates -> (N,) int64 keys that sort in (x, y, z) lexicographic order."""
-    c = coords.astype(np.int64)
-    c += _KEY_OFFSET
-    keys = c[:, 0] << (2 * _KEY_BITS)
-    keys |= c[:, 1] << _KEY_BITS
-    keys |= c[:, 2]
-    return keys
+def voxel_keys(cells: np.ndarray) -> np.ndarray:
+    """(N, 3) integer-valued voxel coordinates (any numeric dtype) -> (N,) int64 keys that sort in (x, y, z)
+    lexicographic order. One float64 product with the fields' place values: every partial sum is an integer below
+    2**45, so it is exact, and it takes half the time of shifting and or-ing int64 columns."""
+    shifted = cells + cells.dtype.type(_KEY_OFFSET)
+    return (shifted @ _KEY_PLACE_VALUES).astype(np.int64)
 
 
 def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, reduce: str = "mean"):
@@ -142,9 +141,11 @@ def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, r
         raise ValueError(f"a point lies {_KEY_OFFSET} or more voxels from the camera; crop the cloud to the "
                          "workspace first")
     grid = cells.astype(np.int32)
-    keys = voxel_keys(grid)
+    keys = voxel_keys(cells)
     if n <= _INDEX_MASK:
-        packed = np.sort((keys << _INDEX_BITS) | np.arange(n, dtype=np.int64))
+        keys <<= _INDEX_BITS
+        keys |= np.arange(n, dtype=np.int64)
+        packed = np.sort(keys)
         order, keys = packed & _INDEX_MASK, packed >> _INDEX_BITS
     else:
         order = np.argsort(keys, kind="stable")  # stable: the first point of a voxel comes first
@@ -200,12 +201,13 @@ def cloud_features(xyz: np.ndarray, rgb: np.ndarray | None, use_color: bool, col
     if not use_color:
         return np.ascontiguousarray(xyz, dtype=np.float32)
     # (rgb / 255 - mean) / std as one multiply and one add per colour column, written into the output. Column by
-    # column: a broadcast over (M, 3) rows runs numpy's inner loop 3 elements at a time, ~4x slower (issue 11).
+    # column, the xyz copy too: an (M, 3) block (a broadcast, or a copy into (M, 6) rows) runs numpy's inner loop 3
+    # elements at a time, 3-4x slower (issue 11).
     std = np.asarray(color_std, np.float32)
     scale, offset = np.float32(1.0 / 255.0) / std, -np.asarray(color_mean, np.float32) / std
     out = np.empty((len(xyz), 6), dtype=np.float32)
-    out[:, :3] = xyz
     for channel in range(3):
+        out[:, channel] = xyz[:, channel]
         column = out[:, 3 + channel]
         np.multiply(rgb[:, channel], scale[channel], out=column, casting="unsafe")
         column += offset[channel]
