@@ -283,6 +283,11 @@ def main(argv=None) -> int:
         if not (args.video.is_file() and args.model.is_file()):
             print(f"end to end: skipped ({args.video} or {args.model} missing)")
         else:
+            # Teleop records while it tracks, and the recorder sets the interpreter's GIL switch interval for its
+            # device loops (RecorderConfig.gil_switch_interval_s, process-wide): both sides run under it here.
+            from adaptac_collect.session.recorder import RecorderConfig
+
+            sys.setswitchinterval(RecorderConfig().gil_switch_interval_s)
             # anchor, ours, anchor again: machine load drifting over the run hits both sides alike
             anchor = [bench_mediapipe_alone(args.video, args.model, args.e2e_frames)]
             fps, frames, tracked, size = bench_end_to_end(args.video, args.model, args.e2e_frames)

@@ -166,6 +166,12 @@ class MediaPipeConfig:
     # MediaPipe Tasks >= 0.10.15 labels the hand as it appears in a non-mirrored image (measured: the shared
     # right-hand video is labelled "Right" on 621/621 frames). Set True for a horizontally flipped (selfie) feed.
     input_is_mirrored: bool = False
+    # The CPU MediaPipe's own threads run on (-1: the last one this process may use; None: wherever the scheduler
+    # puts them). Its graph hands every frame from thread to thread; on a 2-core machine whose other core is busy
+    # (decoding, retargeting, recording) each hand-off waited for a core, and one CPU makes them immediate:
+    # teleop end to end 0.91-0.96 of MediaPipe alone with it, 0.81-0.86 without (BENCHMARKS.md, "Teleop tracking
+    # rate"). Linux only (elsewhere ignored).
+    graph_cpu: int | None = -1
 
 
 @dataclass

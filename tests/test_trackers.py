@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,59 @@ def test_depth_gives_the_wrist_position(frames):
     u, v = out.keypoints_2d[0]
     np.testing.assert_allclose(out.wrist_pose_camera[:3, 3], [(u - w / 2) / 900 * 0.6, (v - h / 2) / 900 * 0.6, 0.6])
     assert no_depth.tracked and no_depth.wrist_pose_camera[2, 3] != pytest.approx(0.6)  # fell back to PnP
+
+
+def test_deferred_tracking_leaves_only_the_geometry_for_later_and_gives_the_same_frames(frames, tracked):
+    """A pipelined source runs the detector on its thread and the hand frame's geometry on the reader's: the frames
+    are the ones `track` gives, the detector ran before `result()` (its host stamp is taken then), and the geometry
+    runs once, in `result()`."""
+    from retarget.trackers import base
+
+    calls = []
+    real = base.tracked_frame
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    with MediaPipeHandTracker(tracker_config()) as tracker:
+        import retarget.trackers.mediapipe_tracker as mt
+
+        mt.tracked_frame, saved = counting, mt.tracked_frame
+        try:
+            deferred = [tracker.track_deferred(f.rgb, f.timestamp_ns) for f in frames]
+            assert calls == []  # nothing of the geometry ran on the "tracking thread"
+            out = [d.result() for d in deferred]
+            out_again = [d.result() for d in deferred]
+        finally:
+            mt.tracked_frame = saved
+    assert len(calls) == sum(d.tracked for d in deferred)  # once per tracked frame, never again
+    assert all(a is b for a, b in zip(out, out_again))
+    for mine, reference in zip(out, tracked, strict=True):
+        assert mine.tracked == reference.tracked
+        if mine.tracked:
+            np.testing.assert_allclose(mine.keypoints_3d, reference.keypoints_3d, atol=1e-6)
+            np.testing.assert_allclose(mine.wrist_pose_camera, reference.wrist_pose_camera, atol=1e-6)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux thread affinity and at least 2 CPUs")
+def test_mediapipe_threads_run_on_the_configured_cpu_and_the_caller_keeps_its_own():
+    need_shared(MODEL)
+    allowed = os.sched_getaffinity(0)
+    tasks = lambda: set(os.listdir("/proc/self/task"))  # noqa: E731 - every thread of this process, native included
+    before = tasks()
+    with MediaPipeHandTracker(tracker_config()) as tracker:  # graph_cpu=-1: the last allowed CPU
+        new = tasks() - before
+        assert new, "MediaPipe started no thread of its own"
+        assert {frozenset(os.sched_getaffinity(int(tid))) for tid in new} == {frozenset({max(allowed)})}
+        assert os.sched_getaffinity(0) == allowed
+    before = tasks()
+    with MediaPipeHandTracker(TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(MODEL), graph_cpu=None))):
+        assert all(os.sched_getaffinity(int(tid)) == allowed for tid in tasks() - before)
+    with pytest.raises(ValueError, match="graph_cpu=4096"):
+        MediaPipeHandTracker(TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(MODEL), graph_cpu=4096)))
+
 
 
 def test_no_hand_is_untracked(frames):

@@ -195,7 +195,12 @@ class TrackedOperatorSource(OperatorHandSource):
             self._thread.start()
 
     def read(self, timeout_s: float) -> OperatorHandFrame:
-        return self._frames.get(timeout_s)
+        """The next tracked frame; its geometry (MANO frame, wrist pose) is finished here, on the reader's thread,
+        so the tracker thread runs MediaPipe back to back (the tracking rate is MediaPipe's, BENCHMARKS.md)."""
+        deferred, image = self._frames.get(timeout_s)
+        hand = deferred.result()
+        hand.image = image
+        return hand
 
     def _run(self) -> None:
         cfg, video = self.config, self.video
@@ -235,15 +240,14 @@ class TrackedOperatorSource(OperatorHandSource):
                     stamp_ns = frame.timestamp_ns  # capture time on the process clock
                 received_ns = getattr(frame, "host_time_ns", None) or clock.now_ns()
                 depth = getattr(frame, "depth", None)
-                hand = self.tracker.track(frame.rgb, stamp_ns, depth=depth, intrinsics=self._intrinsics)
-                hand.image = frame.rgb
+                hand = self.tracker.track_deferred(frame.rgb, stamp_ns, depth=depth, intrinsics=self._intrinsics)
                 self.frames_read += 1
                 self.frames_tracked += int(hand.tracked)
                 camera = self._feed
                 if camera is not None:
                     camera._buffer.put(RGBDFrame(color=frame.rgb, depth=depth, host_time_ns=received_ns,
                                                  device_time_ns=stamp_ns, frame_index=frame.index))
-                self._frames.put(hand)
+                self._frames.put((hand, frame.rgb))
         except Exception as exc:  # noqa: BLE001 - surfaced to readers and to `error`
             self.error = exc
             reason = f"the operator tracker failed on video {video.source}: {exc!r}"

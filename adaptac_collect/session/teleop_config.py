@@ -47,8 +47,8 @@ class OperatorSourceConfig:
     # than one frame period late for is skipped (counted as late) instead of slowing the video down.
     pace_files: bool = True
     max_frames: int | None = None  # stop after this many video frames (None: the whole file)
-    # Frames decoded ahead on their own thread, so decoding a 720p frame (~8 ms) overlaps tracking (0: decode in
-    # the tracker's thread).
+    # Frames decoded ahead on their own thread, so decoding a 720p frame (~2 ms of CPU for the shared H.264 video)
+    # overlaps tracking (0: decode in the tracker's thread).
     prefetch_frames: int = 2
     thread_join_timeout_s: float = 5.0
 

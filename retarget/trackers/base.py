@@ -5,6 +5,7 @@ from __future__ import annotations
 import abc
 import math
 import time
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -155,6 +156,29 @@ def tracked_frame(
     )
 
 
+class DeferredHandFrame:
+    """A frame tracked in two parts: the detector's part already run (on the tracking thread, in frame order, since
+    the detector's state follows the video), the hand frame's geometry (MANO frame, wrist pose) run by `result()`,
+    once, on whichever thread takes the frame. `tracked` is known before: the detector decided it."""
+
+    __slots__ = ("tracked", "_finish", "_frame")
+
+    def __init__(self, tracked: bool, finish: Callable[[], OperatorHandFrame]):
+        self.tracked, self._finish, self._frame = tracked, finish, None
+
+    @classmethod
+    def done(cls, frame: OperatorHandFrame) -> DeferredHandFrame:
+        deferred = cls(frame.tracked, lambda: frame)
+        deferred._frame = frame
+        return deferred
+
+    def result(self) -> OperatorHandFrame:
+        if self._frame is None:
+            self._frame = self._finish()
+            self.tracked = self._frame.tracked  # a degenerate palm found by the geometry: untracked after all
+        return self._frame
+
+
 class HandTracker(abc.ABC):
     """Image (+ optional depth) -> `OperatorHandFrame` for the configured hand side."""
 
@@ -170,6 +194,17 @@ class HandTracker(abc.ABC):
         intrinsics: CameraIntrinsics | None = None,
     ) -> OperatorHandFrame:
         """Track the hand in one frame; never raises for "no hand" (returns tracked=False)."""
+
+    def track_deferred(
+        self,
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> DeferredHandFrame:
+        """`track`, with what need not run on the tracking thread left to `result()` (a pipelined source runs the
+        detector back to back and leaves the rest to its consumer). Backends without such a split track it all now."""
+        return DeferredHandFrame.done(self.track(image_rgb, timestamp_ns, depth, intrinsics))
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the model."""

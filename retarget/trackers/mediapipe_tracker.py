@@ -16,7 +16,14 @@ from retarget.config import (
     HAND_LANDMARKER_URL,
     TrackerConfig,
 )
-from retarget.trackers.base import DEFAULT_CLOCK_NS, HandTracker, check_image, nan_frame, tracked_frame
+from retarget.trackers.base import (
+    DEFAULT_CLOCK_NS,
+    DeferredHandFrame,
+    HandTracker,
+    check_image,
+    nan_frame,
+    tracked_frame,
+)
 from retarget.trackers.types import ClockNs, OperatorHandFrame
 
 _NS_PER_MS = 1_000_000
@@ -47,6 +54,26 @@ class HandDetection:
     world_landmarks: np.ndarray  # (21, 3) metres, camera-aligned axes, origin near the hand centre
     handedness: str  # "right" | "left", as seen in a non-mirrored image
     score: float  # handedness confidence
+
+
+@contextlib.contextmanager
+def threads_created_on_cpu(cpu: int | None):
+    """Threads started inside (by native code too) run on one CPU: Linux threads inherit the affinity of the thread
+    that creates them, so the calling thread takes that CPU for the duration and then gets its own set back.
+    `cpu` -1 is the last CPU this process may use; None (or a platform without affinity) changes nothing."""
+    if cpu is None or not hasattr(os, "sched_setaffinity"):
+        yield
+        return
+    allowed = os.sched_getaffinity(0)
+    chosen = max(allowed) if cpu == -1 else cpu
+    if chosen not in allowed:
+        raise ValueError(f"mediapipe.graph_cpu={cpu}: CPU {chosen} is not one this process may use "
+                         f"({sorted(allowed)}); pick one of those, -1 for the last, or null to leave it to the OS")
+    os.sched_setaffinity(0, {chosen})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, allowed)
 
 
 class MediaPipeHandTracker(HandTracker):
@@ -80,13 +107,14 @@ class MediaPipeHandTracker(HandTracker):
             min_hand_presence_confidence=mp_cfg.min_hand_presence_confidence,
             min_tracking_confidence=mp_cfg.min_tracking_confidence,
         )
-        try:
-            return self._vision.HandLandmarker.create_from_options(options)
-        except (RuntimeError, ValueError) as exc:
-            raise RuntimeError(
-                f"MediaPipe could not load the hand landmarker model {self.model_path}: {exc}. Re-download it from "
-                f"{HAND_LANDMARKER_URL}."
-            ) from exc
+        with threads_created_on_cpu(mp_cfg.graph_cpu):  # MediaPipe starts its graph's threads here
+            try:
+                return self._vision.HandLandmarker.create_from_options(options)
+            except (RuntimeError, ValueError) as exc:
+                raise RuntimeError(
+                    f"MediaPipe could not load the hand landmarker model {self.model_path}: {exc}. Re-download it from "
+                    f"{HAND_LANDMARKER_URL}."
+                ) from exc
 
     @property
     def fallback_active(self) -> bool:
@@ -157,17 +185,33 @@ class MediaPipeHandTracker(HandTracker):
         depth: np.ndarray | None = None,
         intrinsics: CameraIntrinsics | None = None,
     ) -> OperatorHandFrame:
+        return self.track_deferred(image_rgb, timestamp_ns, depth, intrinsics).result()
+
+    def track_deferred(
+        self,
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> DeferredHandFrame:
+        """MediaPipe and the handedness choice now; the MANO frame and the wrist pose (PnP, depth) in `result()`."""
         image_rgb = check_image(image_rgb)
         best, other = self.select(self.detect(image_rgb, timestamp_ns))
         keep = image_rgb if self.config.keep_image else None
         if best is None:
             if other is not None:  # only the wrong hand is visible: untracked, marked with the side seen
-                return nan_frame(timestamp_ns, other.handedness, other.score, keep, self.clock_ns)
-            return nan_frame(timestamp_ns, image=keep, clock_ns=self.clock_ns)
-        return tracked_frame(
-            best.world_landmarks, best.keypoints_2d, best.handedness, best.score, timestamp_ns, image_rgb,
-            self.config, depth, intrinsics, self.clock_ns,
-        )  # fmt: skip
+                return DeferredHandFrame.done(nan_frame(timestamp_ns, other.handedness, other.score, keep,
+                                                        self.clock_ns))
+            return DeferredHandFrame.done(nan_frame(timestamp_ns, image=keep, clock_ns=self.clock_ns))
+        host_ns = int(self.clock_ns())  # when the detector answered, whichever thread finishes the frame
+
+        def finish() -> OperatorHandFrame:
+            return tracked_frame(
+                best.world_landmarks, best.keypoints_2d, best.handedness, best.score, timestamp_ns, image_rgb,
+                self.config, depth, intrinsics, lambda: host_ns,
+            )  # fmt: skip
+
+        return DeferredHandFrame(True, finish)
 
     def close(self) -> None:
         for name in ("_landmarker", "_fallback"):
