@@ -107,13 +107,7 @@ def _rollout_setup(args, policy, config, rollout: int, lockstep: bool, results: 
     else:
         rig = rigs.build_sim_rig(sim_config)
     try:
-        if rig.hand_side != policy.hand_side:
-            raise UsageError(f"the policy drives a {policy.hand_side} hand but the rig has a {rig.hand_side} hand")
-        cameras = rig.devices.cameras
-        camera_name = policy.data_config.camera or (next(iter(cameras)) if len(cameras) == 1 else None)
-        if camera_name not in cameras:
-            raise UsageError(f"the policy was trained on camera {policy.data_config.camera!r}; the rig has "
-                             f"{sorted(cameras)}")
+        camera_name = policy.camera_on(rig)
         latest = LatestSamples()
         devices = tap_devices(rig.devices, latest)
         monitor = None

@@ -55,7 +55,6 @@ def summarize_trials(task: str, checkpoint: str, variant: str, trials: list[dict
 
 def _trial_setup(args, policy, record_config, trial: int, outcomes: list):
     """One trial's rig (the task scene of seed args.seed + trial), tapped devices and checked policy controller."""
-    from adaptac_collect.errors import UsageError
     from adaptac_collect.session.policy_controller import (
         LatestSamples,
         PolicyController,
@@ -69,13 +68,7 @@ def _trial_setup(args, policy, record_config, trial: int, outcomes: list):
     config = dataclasses.replace(record_config, sim=dataclasses.replace(record_config.sim, seed=seed))
     rig, task = build_task_rig(args.task, config)
     try:
-        if rig.hand_side != policy.hand_side:
-            raise UsageError(f"the policy drives a {policy.hand_side} hand but the rig has a {rig.hand_side} hand")
-        cameras = rig.devices.cameras
-        camera_name = policy.data_config.camera or (next(iter(cameras)) if len(cameras) == 1 else None)
-        if camera_name not in cameras:
-            raise UsageError(f"the policy was trained on camera {policy.data_config.camera!r}; the rig has "
-                             f"{sorted(cameras)}")
+        camera_name = policy.camera_on(rig)
     except BaseException:
         rig.close()
         raise

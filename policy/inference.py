@@ -190,6 +190,20 @@ class Policy:
             self._ensemblers[self._buffer] = TemporalEnsembler(self.config.ensemble, self.config.ensemble_k)
         return self._ensemblers[self._buffer]
 
+    def camera_on(self, rig) -> str:
+        """The rig's camera this policy reads (the one it was trained on, or the rig's only one); a rig whose hand
+        side or cameras do not fit the policy is a `UsageError` naming both."""
+        from adaptac_collect.errors import UsageError
+
+        if rig.hand_side != self.hand_side:
+            raise UsageError(f"the policy drives a {self.hand_side} hand but the rig has a {rig.hand_side} hand")
+        cameras = rig.devices.cameras
+        name = self.data_config.camera or (next(iter(cameras)) if len(cameras) == 1 else None)
+        if name not in cameras:
+            raise UsageError(f"the policy was trained on camera {self.data_config.camera!r}; the rig has "
+                             f"{sorted(cameras)}")
+        return name
+
     def set_workspace(self, lower_m, upper_m) -> None:
         """Clamp TCP targets into this base-frame box (the rig's, e.g. RigConfig.arm.workspace_lower_m/upper_m)."""
         self.config = dataclasses.replace(self.config, tcp_workspace_min_m=tuple(float(v) for v in lower_m),
