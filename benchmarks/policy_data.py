@@ -48,18 +48,37 @@ def record_sim_episodes(out: Path, count: int, seconds: float) -> list[Path]:
     return paths
 
 
-def loader_rate(dataset, workers: int, batch_size: int, seconds: float) -> float:
+def _process_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process (Linux /proc), None where unavailable."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def loader_rate(dataset, workers: int, batch_size: int, seconds: float) -> tuple[float, float | None]:
+    """(samples/s, CPU ms per sample of whoever builds the samples: this process with 0 workers, else the workers
+    together; None where /proc is unavailable). CPU time holds on a shared machine where samples/s does not."""
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=workers, collate_fn=collate,
                         persistent_workers=workers > 0, drop_last=True)
     for _ in loader:  # warm-up epoch: worker start, page cache
         break
-    n, start = 0, time.perf_counter()
+    # Persistent workers stay with the loader's iterator (torch keeps them there; not a public API, hence the guard).
+    pids = [w.pid for w in getattr(getattr(loader, "_iterator", None), "_workers", [])] if workers else []
+    def cpu_s():
+        if not workers:
+            return time.process_time()
+        times = [_process_cpu_s(pid) for pid in pids]
+        return None if not pids or None in times else sum(times)
+    n, cpu0, start = 0, cpu_s(), time.perf_counter()
     while time.perf_counter() - start < seconds:
         for batch in loader:
             n += batch["batch_size"]
             if time.perf_counter() - start >= seconds:
                 break
-    return n / (time.perf_counter() - start)
+    rate, cpu1 = n / (time.perf_counter() - start), cpu_s()
+    return rate, (None if cpu0 is None or cpu1 is None else 1e3 * (cpu1 - cpu0) / n)
 
 
 def main() -> None:
@@ -111,7 +130,7 @@ def main() -> None:
 
         print(f"\nloader from cache: batch {args.batch_size}, goal >= {GOAL_SAMPLES_PER_S} samples/s with "
               f"{args.workers} workers")
-        print(f"{'setting':34s} {'workers':>7s} {'samples/s':>10s} {'ms/sample':>10s} {'goal':>6s}")
+        print(f"{'setting':34s} {'workers':>7s} {'samples/s':>10s} {'ms/sample':>10s} {'CPU ms/sample':>14s} {'goal':>6s}")
         settings = [
             ("xyz, no augmentation (AdapTac)", base),
             ("xyz + SE(3) augmentation", dataclasses.replace(base, augmentation=AugmentationConfig(enabled=True))),
@@ -121,9 +140,10 @@ def main() -> None:
         for name, config in settings:
             ds = PolicyDataset(episodes, cache, config)
             for workers in sorted({0, args.workers}):
-                rate = loader_rate(ds, workers, args.batch_size, args.seconds)
+                rate, cpu_ms = loader_rate(ds, workers, args.batch_size, args.seconds)
                 verdict = ("ok" if rate >= GOAL_SAMPLES_PER_S else "MISS") if workers == args.workers else ""
-                print(f"{name:34s} {workers:7d} {rate:10.0f} {1e3 / rate:10.2f} {verdict:>6s}")
+                cpu = "n/a" if cpu_ms is None else f"{cpu_ms:.2f}"
+                print(f"{name:34s} {workers:7d} {rate:10.0f} {1e3 / rate:10.2f} {cpu:>14s} {verdict:>6s}")
         if args.profile:
             profile_samples(PolicyDataset(episodes, cache, settings[-1][1]), args.profile, settings[-1][0])
 
