@@ -71,6 +71,9 @@ def test_eval_end_to_end_on_a_tiny_checkpoint(tiny_checkpoint, tmp_path):
     plot = _cli("plot-attention", trial["episode"], "--out", str(tmp_path / "plots"))
     png = tmp_path / "plots" / (Path(trial["episode"]).stem + ".attention.png")
     assert f"wrote {png}" in plot.stdout and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = _cli("report", trial["episode"], "--output", str(tmp_path / "report.png"))  # `report` on a rollout
+    assert f"wrote {tmp_path / 'report.png'}" in report.stdout
+    assert (tmp_path / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     bad = _cli("eval", "--task", "open_door", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "x"),
                check=False)
     assert bad.returncode != 0 and "unknown sim task 'open_door'" in bad.stderr

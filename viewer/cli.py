@@ -9,6 +9,7 @@ import dataclasses
 import signal
 import sys
 import threading
+from pathlib import Path
 
 EXIT_FAILED = 1
 
@@ -118,8 +119,15 @@ def cmd_ls(args) -> int:
 
 def cmd_report(args) -> int:
     from viewer.index import CurationError, CurationIndex
-    from viewer.report import write_report
+    from viewer.report import AttentionPlotError, write_attention_plot, write_report
 
+    if Path(args.dataset).suffix == ".mcap":  # one rollout: its attention over the task's stages
+        try:
+            path = write_attention_plot(args.dataset, args.out)
+        except (AttentionPlotError, OSError) as exc:
+            return _fail(str(exc))
+        print(f"wrote {path}")
+        return 0
     try:
         with CurationIndex(args.dataset, readonly=True) as index:
             path = write_report(index, args.out)
@@ -257,7 +265,11 @@ def register(sub) -> None:
     rev.add_argument("--no-browser", action="store_true", help="with --web: do not open a browser")
     rev.set_defaults(func=cmd_review)
 
-    report = sub.add_parser("report", help="write an HTML report of a dataset (durations, labels, forces, drops)")
-    report.add_argument("dataset", metavar="DATASET")
-    report.add_argument("--output", dest="out", metavar="FILE.html", help="output file (default DATASET/curation_report.html)")
+    report = sub.add_parser("report", help="write an HTML report of a dataset (durations, labels, forces, drops), or "
+                                           "the attention plot (PNG) of one policy rollout")
+    report.add_argument("dataset", metavar="DATASET | EPISODE.mcap",
+                        help="a dataset folder, or a rollout recorded by eval/run-policy (its visual vs tactile "
+                             "attention over the task's stages, as plot-attention)")
+    report.add_argument("--output", dest="out", metavar="FILE",
+                        help="output file (default DATASET/curation_report.html, or EPISODE.attention.png)")
     report.set_defaults(func=cmd_report)
