@@ -14,6 +14,8 @@ from __future__ import annotations
 import ctypes
 import os
 
+from torch.utils.data import get_worker_info
+
 # glibc mallopt parameters (malloc.h).
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -30,7 +32,7 @@ def _glibc():
     """The running process's C library when it is glibc (its symbols are already loaded: no library search)."""
     try:
         libc = ctypes.CDLL(None)
-    except OSError:  # Windows: no global symbol table
+    except (OSError, TypeError):  # Windows: no global symbol table to open
         return None
     return libc if hasattr(libc, "mallopt") and hasattr(libc, "gnu_get_libc_version") else None
 
@@ -50,8 +52,6 @@ def retain_freed_memory() -> bool:
 
 def retain_freed_memory_in_worker() -> bool:
     """``retain_freed_memory`` inside a torch DataLoader worker; a no-op (False) in any other process."""
-    from torch.utils.data import get_worker_info
-
     if get_worker_info() is None:
         return False
     return retain_freed_memory()
