@@ -124,8 +124,9 @@ def voxelize(points: np.ndarray, colors: np.ndarray | None, voxel_size: float, r
 
     ``reduce="mean"``: each voxel's mean point and colour (open3d's voxel_down_sample; building clouds from depth).
     ``reduce="first"``: the voxel's first point, as MinkowskiEngine's default quantisation (one point per voxel kept)
-    that RISE applies to its augmented, already voxelised clouds; used to re-voxelise augmented samples, where a
-    voxel rarely holds more than one point and the averaging pass was most of a sample's time."""
+    that RISE applies to its augmented, already voxelised clouds; used to re-voxelise augmented samples (after a
+    +-30 deg rotation of a 5 mm cloud about a quarter of its points fall in a voxel another point holds), where the
+    averaging pass was most of a sample's time."""
     if reduce not in ("mean", "first"):
         raise ValueError(f"reduce must be 'mean' or 'first', got {reduce!r}")
     if voxel_size <= 0:
