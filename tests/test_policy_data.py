@@ -216,6 +216,30 @@ def test_tactile_features_layout():
         tactile_features(poses[0], readings)
 
 
+def test_pad_orientations_are_scipys_euler_angles_including_gimbal_lock():
+    """The closed form of the pad orientation feature is scipy's as_euler("xyz") / pi, gimbal lock included (the
+    pads' frames can sit there), and other conventions still go through scipy."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    from policy.data.tactile_features import pad_orientation_features
+
+    random = Rotation.random(5000, random_state=3)
+    locked = Rotation.from_euler("xyz", [[a, b, c] for a in (-2.5, 0.3, 3.0) for b in (np.pi / 2, -np.pi / 2)
+                                         for c in (-1.0, 0.0, 2.2)])
+    for rotations in (random, locked):
+        matrices = rotations.as_matrix()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Gimbal lock detected")
+            expected = rotations.as_euler("xyz") / np.pi if rotations is random else \
+                Rotation.from_matrix(matrices).as_euler("xyz") / np.pi
+            expected_zyx = Rotation.from_matrix(matrices).as_euler("zyx") / np.pi
+        np.testing.assert_allclose(pad_orientation_features(matrices), expected, atol=1e-12)
+        np.testing.assert_allclose(pad_orientation_features(matrices, "zyx"), expected_zyx, atol=1e-12)
+    assert pad_orientation_features(locked.as_matrix().reshape(3, 6, 3, 3)).shape == (3, 6, 3)
+
+
 def test_taxel_graph_edges():
     undirected = taxel_edge_index(directed=False, self_loops=False)
     assert undirected.shape == (2, 8 * 22)
@@ -384,7 +408,14 @@ def test_dataset_over_two_sim_episodes(episodes, tmp_path):
     tiny = policy_config("ours", size="tiny")
     small = PolicyDataset(episodes, tmp_path / "cache", DataConfig.matching(tiny).with_workspace("sim"))
     assert not small.report.built  # horizons act at load time: same cache
-    loss, metrics = AdapTacPolicy(tiny).compute_loss(collate([small[i] for i in range(3)]))
+    samples = [small[i] for i in range(3)]
+    batch = collate(samples)  # each sample's rows in order, behind its batch column; the rest stacked
+    expected = np.concatenate([np.column_stack([np.full(len(x["cloud_coords"]), k), x["cloud_coords"]])
+                               for k, x in enumerate(samples)])
+    np.testing.assert_array_equal(batch["cloud_coords"].numpy(), expected)
+    np.testing.assert_array_equal(batch["cloud_feats"].numpy(), np.concatenate([x["cloud_feats"] for x in samples]))
+    np.testing.assert_array_equal(batch["tactile"].numpy(), np.stack([x["tactile"] for x in samples]))
+    loss, metrics = AdapTacPolicy(tiny).compute_loss(batch)
     assert torch.isfinite(loss) and "force_loss" in metrics
 
 

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -717,6 +718,10 @@ def test_collate_checks_keys():
     samples = [make_sample(TINY, g), make_sample(TINY, g)]
     batch = collate(samples)
     assert batch["batch_size"] == 2 and batch["cloud_coords"].shape[1] == 4
+    expected = np.concatenate([np.column_stack([np.full(len(s["cloud_coords"]), i), s["cloud_coords"]])
+                               for i, s in enumerate(samples)])
+    np.testing.assert_array_equal(batch["cloud_coords"].numpy(), expected)  # batch column, then each sample's rows
+    np.testing.assert_array_equal(batch["cloud_feats"].numpy(), np.concatenate([s["cloud_feats"] for s in samples]))
     assert batch["tactile"].shape == (2, 120, 12) and batch["action"].shape == (2, TINY.action_head.horizon, 25)
     del samples[1]["tactile"]
     with pytest.raises(KeyError, match="tactile"):

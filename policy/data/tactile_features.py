@@ -53,10 +53,34 @@ def pad_poses_in_camera(
     return np.stack(pads, axis=-3)
 
 
+# Below this |cos(pitch)| the extrinsic x-y-z angles are at gimbal lock (scipy's threshold, on the angle, is 1e-7).
+_GIMBAL_LOCK_COS = 1e-7
+
+
+def _euler_xyz(rotations: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations R = Rz(c) Ry(b) Rx(a) -> (N, 3) extrinsic x-y-z angles (a, b, c), scipy's
+    as_euler("xyz") in closed form (a pass of scipy's general algorithm per call was ~0.25 ms of an augmented
+    sample, issue 11). At gimbal lock (b = +-pi/2) the z angle is 0 and x takes the whole turn, as scipy does."""
+    r = rotations
+    sin_b = np.clip(-r[:, 2, 0], -1.0, 1.0)
+    cos_b = np.hypot(r[:, 0, 0], r[:, 1, 0])
+    angles = np.empty((len(r), 3))
+    angles[:, 0] = np.arctan2(r[:, 2, 1], r[:, 2, 2])
+    angles[:, 1] = np.arctan2(sin_b, cos_b)
+    angles[:, 2] = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    locked = cos_b < _GIMBAL_LOCK_COS
+    if locked.any():  # R = Ry(+-pi/2) Rx(a) with c = 0: a from the y-z block of the second row
+        lock = r[locked]
+        angles[locked, 0] = np.arctan2(-lock[:, 1, 2], lock[:, 1, 1])
+        angles[locked, 2] = 0.0
+    return angles
+
+
 def pad_orientation_features(rotations: np.ndarray, convention: str = "xyz") -> np.ndarray:
     """(..., 3, 3) -> (..., 3) Euler angles / pi."""
     shape = rotations.shape[:-2]
-    angles = Rotation.from_matrix(rotations.reshape(-1, 3, 3)).as_euler(convention)
+    flat = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    angles = _euler_xyz(flat) if convention == "xyz" else Rotation.from_matrix(flat).as_euler(convention)
     return (angles / np.pi).reshape(*shape, 3)
 
 
