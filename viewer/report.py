@@ -251,6 +251,7 @@ ATTENTION_COLORS = {"visual": "#7b4fa0", "tactile": "#2f6fd0"}  # the paper's at
 STAGE_SHADES = {"reach": "#f2f2f2", "contact": "#fde9c9", "manipulate": "#dcefdc"}
 ATTENTION_PLOT_SIZE_IN = (8.0, 4.5)
 ATTENTION_PLOT_DPI = 120
+ATTENTION_NARROW_STAGE = 0.12  # of the time axis: a stage shorter than this has its label raised
 
 
 class AttentionPlotError(AdaptacError, ValueError):
@@ -319,12 +320,15 @@ def write_attention_plot(episode_path, output=None) -> Path:
         end_s = max(trace.times_s[-1], trace.stages[-1][1]) + 0.2
         bounds = [t for _, t in trace.stages[1:]] + [end_s]
         means = trace.stage_means()
+        raised = False
         for (stage, start), stop in zip(trace.stages, bounds):
             ax.axvspan(start, stop, color=STAGE_SHADES.get(stage, "#eeeeee"), zorder=0)
             text = stage
             if stage in means:
                 text += "\n" + " / ".join(f"{label[0]} {w:.2f}" for label, w in zip(trace.labels, means[stage]))
-            ax.text((start + stop) / 2, 1.02, text, ha="center", va="bottom", fontsize=8)
+            # a stage too short for its label (a brief contact) gets its label raised, clear of its neighbours'
+            raised = (stop - start) < ATTENTION_NARROW_STAGE * end_s and not raised
+            ax.text((start + stop) / 2, 1.02 + (0.13 if raised else 0.0), text, ha="center", va="bottom", fontsize=8)
         for k, label in enumerate(trace.labels):
             ax.plot(trace.times_s, [w[k] for w in trace.weights], marker=".", label=label,
                     color=ATTENTION_COLORS.get(label))
@@ -335,7 +339,7 @@ def write_attention_plot(episode_path, output=None) -> Path:
         verdict = ""
         if trace.outcome:
             verdict = f" - {trace.outcome.get('task')}: {'success' if trace.outcome.get('success') else 'failure'}"
-        ax.set_title(f"{Path(trace.episode).name}{verdict}", fontsize=9, pad=28)
+        ax.set_title(f"{Path(trace.episode).name}{verdict}", fontsize=9, pad=44)
         ax.legend(loc="lower right", fontsize=8)
         fig.tight_layout()
         output.parent.mkdir(parents=True, exist_ok=True)
