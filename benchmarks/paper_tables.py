@@ -387,8 +387,8 @@ def main(argv=None) -> int:
     results = load_results(runner.work)
     markdown = render_markdown(results, tuple(args.tables), tuple(args.tasks))
     header = (f"Paper tables on the sim rig ({args.mode} mode, training seeds {args.seeds}, {runner.demos} "
-              f"demonstrations per task, {runner.trials} trials per row; this run took "
-              f"{(time.perf_counter() - started) / 60:.1f} min)\n\n")
+              f"demonstrations per task, {runner.trials} trials per row; this invocation took "
+              f"{(time.perf_counter() - started) / 60:.1f} min, rows done before it reused)\n\n")
     (runner.work / "paper_tables.md").write_text(header + markdown)
     render_png(results, runner.work / "paper_tables.png", tuple(args.tables), tuple(args.tasks))
     print(header + markdown)
