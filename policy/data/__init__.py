@@ -9,6 +9,7 @@
 - ``cache``: the per-episode memory-mapped cache file and its keys
 - ``extract``: one episode -> the cache arrays
 - ``dataset``: ``PolicyDataset`` and ``collate`` (sample layout in its docstring)
+- ``allocator``: DataLoader workers keep their freed heap (glibc thresholds), so samples do not page-fault
 """
 
 from policy.data.dataset import BuildReport, DatasetError, EpisodeEntry, PolicyDataset, collate, resolve_episodes
