@@ -73,7 +73,8 @@ class SteppingClock:
 
 
 # ---- recording and reading helpers -----------------------------------------------------------------------------------
-def record(path: Path, devices: RigDevices, seconds: float, controller: Controller | None = None, rig=None) -> Path:
+def record(path: Path, devices: RigDevices, seconds: float, controller: Controller | None = None, rig=None,
+           config: RecorderConfig | None = None) -> Path:
     rig_like = rig or SimpleNamespace(name="bench", hand_side="right")
     # What rigs.build_real_rig adds to build_real_devices' rig: the cameras' calibration and base->camera poses.
     calibration = {f"camera/{name}": camera_calibration(name, cam) for name, cam in devices.cameras.items()}
@@ -84,7 +85,7 @@ def record(path: Path, devices: RigDevices, seconds: float, controller: Controll
         new_episode_info("driver-recording", "pytest", rig_like),
         devices,
         controller,
-        RecorderConfig(),
+        config or RecorderConfig(),
         calibration,
         getattr(rig, "robot", None),
         getattr(rig, "hand_model_urdf", None),
@@ -510,7 +511,11 @@ def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
         devices.tactile.start()
         board.start(Gen1StreamPlan(cycles=int(TACTILE_RATE_HZ * RECORD_S * 2), truncate_probability=0.0,
                                    unplug_after=False, truncate_final_frame=False))
-        path = record(tmp_path / "rig.mcap", devices, RECORD_S, controller, rig=rig)
+        # The camera plays in real time, and the recorder's encoder runs niced: on a loaded machine a frame queue of
+        # the default size fills and the recorder drops frames, by design (a device loop never blocks). Room for every
+        # frame of the playback keeps "the recorder loses none it received" exact however slow the machine is.
+        roomy = RecorderConfig(frame_queue_capacity=CAMERA_FRAMES + 1)
+        path = record(tmp_path / "rig.mcap", devices, RECORD_S, controller, rig=rig, config=roomy)
     finally:
         if rig is not None:
             rig.close()

@@ -18,12 +18,19 @@ from dataclasses import dataclass, field
 
 from adaptac_collect.devices.real_config import RigConfig
 
-PAXINI_LISTEN_S = 0.3  # a GEN1 board streams at ~30-100 Hz: several frames arrive in this time
+# A GEN1 board streams at ~30-100 Hz: several frames arrive in the first 0.3 s. Listening stops once enough have
+# arrived, so the longer limit costs time only on ports that are not a GEN1 board, and a loaded host that reads the
+# port late still hears the board.
+PAXINI_LISTEN_S = 1.0
+PAXINI_FRAMES_ENOUGH = 5
 PAXINI_GEN1_BAUDRATE = 460800
 PAXINI_GEN3_BAUDRATE = 921600
 PAXINI_GEN3_TIMEOUT_S = 0.3
 DYNAMIXEL_BAUDRATE = 4_000_000
 DYNAMIXEL_PROBE_IDS = tuple(range(16))
+# A servo answers a ping within microseconds, but the SDK's reply window is a few tens of milliseconds of host time:
+# on a loaded host the reply can be read after the window closed. An id that did not answer is pinged again.
+DYNAMIXEL_PING_ATTEMPTS = 3
 
 
 @dataclass
@@ -96,7 +103,7 @@ def probe_paxini_gen1(port: str, listen_s: float = PAXINI_LISTEN_S) -> FoundDevi
     with serial.Serial(port, PAXINI_GEN1_BAUDRATE, timeout=0.02) as link:
         link.reset_input_buffer()
         deadline = time.monotonic() + listen_s
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and len(frames) < PAXINI_FRAMES_ENOUGH:
             data = link.read(max(1, link.in_waiting))
             frames += parser.feed(data, 0) if data else parser.flush()
     frames += parser.flush()
@@ -107,7 +114,7 @@ def probe_paxini_gen1(port: str, listen_s: float = PAXINI_LISTEN_S) -> FoundDevi
 
 
 def probe_dynamixel(port: str, baudrate: int = DYNAMIXEL_BAUDRATE, ids: Iterable[int] = DYNAMIXEL_PROBE_IDS):
-    """Ping each id once with Protocol 2.0; found when any servo answers."""
+    """Ping each id with Protocol 2.0 (up to DYNAMIXEL_PING_ATTEMPTS times); found when any servo answers."""
     from adaptac_collect.devices.leap_dynamixel import PROTOCOL_VERSION, _import_dynamixel_sdk
 
     sdk = _import_dynamixel_sdk()
@@ -118,9 +125,11 @@ def probe_dynamixel(port: str, baudrate: int = DYNAMIXEL_BAUDRATE, ids: Iterable
         packet = sdk.PacketHandler(PROTOCOL_VERSION)
         models = {}
         for motor in ids:
-            model, result, _ = packet.ping(handler, motor)
-            if result == sdk.COMM_SUCCESS:
-                models[motor] = model
+            for _ in range(DYNAMIXEL_PING_ATTEMPTS):
+                model, result, _ = packet.ping(handler, motor)
+                if result == sdk.COMM_SUCCESS:
+                    models[motor] = model
+                    break
     finally:
         handler.closePort()
     if not models:
