@@ -8,11 +8,13 @@
 - ``poses``: 25-D action <-> TCP poses, camera <-> base frame
 - ``cache``: the per-episode memory-mapped cache file and its keys
 - ``extract``: one episode -> the cache arrays
-- ``dataset``: ``PolicyDataset`` and ``collate`` (sample layout in its docstring)
+- ``dataset``: ``PolicyDataset`` (sample layout in its docstring)
+- ``collate``: samples -> one batch (clouds concatenated with a batch column, the rest stacked)
 - ``allocator``: DataLoader workers keep their freed heap (glibc thresholds), so samples do not page-fault
 """
 
-from policy.data.dataset import BuildReport, DatasetError, EpisodeEntry, PolicyDataset, collate, resolve_episodes
+from policy.data.collate import collate
+from policy.data.dataset import BuildReport, DatasetError, EpisodeEntry, PolicyDataset, resolve_episodes
 from policy.data.extract import EpisodeDataError
 from policy.data.normalize import ActionNormalizer
 

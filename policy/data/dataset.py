@@ -51,6 +51,7 @@ from adaptac_collect.contract.reader import Episode, EpisodeError
 from policy.data import augment as aug
 from policy.data.allocator import retain_freed_memory_in_worker
 from policy.data.cache import ArrayFile, CacheFileError, cache_path, episode_key, write_arrays
+from policy.data.collate import CLOUD_COORDS, CLOUD_FEATS
 from policy.data.cloud import cloud_features, voxelize
 from policy.data.extract import CACHE_ARRAYS, EpisodeDataError, decode_cloud_xyz, extract_episode, hand_model
 from policy.data.forces import contact_threshold_from_data
@@ -59,9 +60,6 @@ from policy.data.poses import transform_actions
 from policy.data.tactile_features import tactile_features
 from policy.data_config import DataConfig
 
-CLOUD_COORDS = "cloud_coords"
-CLOUD_FEATS = "cloud_feats"
-CONCATENATED_KEYS = (CLOUD_COORDS, CLOUD_FEATS)
 
 
 class DatasetError(ValueError):
@@ -381,29 +379,3 @@ class PolicyDataset(Dataset):
             "episode_index": np.int64(e),
             "frame_index": np.int64(t),
         }
-
-
-def collate(samples) -> dict:
-    """Samples -> one batch of tensors: clouds concatenated with a leading batch column, the rest stacked."""
-    if not samples:
-        raise ValueError("cannot collate an empty list of samples")
-    sizes = [len(s[CLOUD_COORDS]) for s in samples]
-    coords = np.empty((sum(sizes), 4), dtype=np.int32)
-    coords[:, 0] = np.repeat(np.arange(len(samples), dtype=np.int32), sizes)
-    # Column by column into the (N, 4) rows: a (N, 3) block copy runs numpy's inner loop 3 elements at a time
-    # (0.30 -> 0.17 ms per sample of ~31k voxels, measured), and no concatenated intermediate is built.
-    start = 0
-    for sample, size in zip(samples, sizes):
-        block = sample[CLOUD_COORDS]
-        for axis in range(3):
-            coords[start:start + size, axis + 1] = block[:, axis]
-        start += size
-    batch = {
-        CLOUD_COORDS: torch.from_numpy(coords),
-        CLOUD_FEATS: torch.from_numpy(np.concatenate([s[CLOUD_FEATS] for s in samples])),
-        "batch_size": len(samples),
-    }
-    for key in samples[0]:
-        if key not in CONCATENATED_KEYS:
-            batch[key] = torch.from_numpy(np.stack([np.asarray(s[key]) for s in samples]))
-    return batch
