@@ -10,6 +10,7 @@
 - ``extract``: one episode -> the cache arrays
 - ``dataset``: ``PolicyDataset`` (sample layout in its docstring)
 - ``collate``: samples -> one batch (clouds concatenated with a batch column, the rest stacked)
+- ``shared_batches``: worker -> training process through recycled shared-memory slots (no per-batch copy)
 - ``allocator``: DataLoader workers keep their freed heap (glibc thresholds), so samples do not page-fault
 """
 
