@@ -15,7 +15,8 @@ every stream has ended. The sources' own CPU time (thread time outside their wai
 
 Goals (issue 2): 0 drops, <= 1 core of CPU for the recorder process (process CPU time / wall time over the run),
 worst stamp skew <= 5 ms (as `adaptac_collect.contract.summary.summarize` computes it from the episode); MB per
-minute reported. Also the simulated rig's real-time factor (physics + 30 Hz camera) and its physics-only rate.
+minute reported. Anchor for the skew: the machine's own wake-up lateness, probed before the run by one thread at the
+device loops' priority that only sleeps (``machine_wakeup_floor``); the recorder cannot be steadier than that. Also the simulated rig's real-time factor (physics + 30 Hz camera) and its physics-only rate.
 """
 
 from __future__ import annotations
@@ -377,6 +378,37 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
     }
 
 
+def machine_wakeup_floor(seconds: float, realtime_priority: int, period_s: float = 0.001) -> dict:
+    """How late this machine wakes a thread that does nothing else: a thread at the device loops' priority
+    (SCHED_FIFO where allowed) sleeps ``period_s`` over and over and records how much later than asked it wakes.
+    Measured alone, before the recorder runs, it is the anchor for the recorder's worst stamp skew: a device loop is
+    stamped on waking, so no recorder can be stamped more steadily than the machine wakes a thread (a VM whose vCPU
+    the host pauses for 6 ms shows 6 ms here, with Python, GIL and recorder out of the picture)."""
+    lateness_ms: list[float] = []
+    granted = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+            granted.append(True)
+        except (OSError, AttributeError):
+            granted.append(False)
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            t = time.perf_counter()
+            time.sleep(period_s)
+            lateness_ms.append((time.perf_counter() - t - period_s) * 1e3)
+
+    thread = threading.Thread(target=probe, name="wakeup-floor")
+    thread.start()
+    thread.join()
+    late = np.asarray(lateness_ms)
+    return {"seconds": seconds, "wakeups": len(late), "realtime": bool(granted and granted[0]),
+            "max_ms": float(late.max()) if len(late) else 0.0,
+            "p99_ms": float(np.percentile(late, 99)) if len(late) else 0.0,
+            "over_goal": int((late > GOAL_SKEW_MS).sum())}
+
+
 def bench_sim(seconds: float) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from adaptac_collect.sim import SimRig, SimRigConfig
@@ -452,6 +484,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="niceness of the recorder's encoders and writer (RecorderConfig.background_niceness)")
     parser.add_argument("--depth-encoding", choices=codec.DEPTH_ENCODINGS, default=RecorderConfig.depth_encoding,
                         help="how depth is written (RecorderConfig.depth_encoding): raw 16UC1 or 16-bit PNG")
+    parser.add_argument("--floor-seconds", type=float, default=None,
+                        help="seconds of the machine's own wake-up lateness probe before the run (default: the "
+                             "duration, at most 20; 0 = skip)")
     parser.add_argument("--live-view", action="store_true",
                         help="with the live view on (viewer.live.LiveView, as `record --view`), its stream saved to a "
                              "temporary .rrd: all of the view's work in the recorder's process, no viewer window")
@@ -464,6 +499,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(machine, flush=True)
     print(f"depth encoding: {args.depth_encoding}", flush=True)
     config = ReplayConfig(duration_s=args.duration, width=args.width, height=args.height, ring_frames=args.ring)
+    floor_s = min(args.duration, 20.0) if args.floor_seconds is None else args.floor_seconds
+    floor = machine_wakeup_floor(floor_s, RecorderConfig().device_realtime_priority) if floor_s > 0 else None
     with tempfile.TemporaryDirectory() as tmp:
         recorder_config = dataclasses.replace(RecorderConfig(), background_niceness=args.background_niceness,
                                               depth_encoding=args.depth_encoding)
@@ -486,6 +523,14 @@ def main(argv: list[str] | None = None) -> dict:
     results["machine"] = machine
     print()
     print(format_table(results), flush=True)
+    if floor is not None:
+        results["wakeup_floor"] = floor
+        ratio = results["worst_skew_ms"] / floor["max_ms"] if floor["max_ms"] > 0 else float("nan")
+        print(f"\nanchor, this machine's own wake-up lateness ({floor['wakeups']} sleeps of 1 ms in "
+              f"{floor['seconds']:g} s, one thread, {'SCHED_FIFO' if floor['realtime'] else 'normal priority'}, "
+              f"before the run): worst {floor['max_ms']:.2f} ms, p99 {floor['p99_ms']:.2f} ms, "
+              f"{floor['over_goal']} wake-ups later than {GOAL_SKEW_MS:g} ms; recorder's worst skew / machine's "
+              f"worst lateness = {ratio:.2f}", flush=True)
     if not args.no_sim:
         s = bench_sim(min(args.duration, 10.0))
         results["sim"] = s

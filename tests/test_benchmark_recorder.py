@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,31 @@ def test_smoke_run_reports_every_figure_and_exact_sample_counts(bench, tmp_path,
         if report["drops"] == 0:
             assert stream["written"] == n, (topic, stream)
     assert report["bytes_per_min"] > 0 and report["size_bytes"] > 0
+    floor = report["wakeup_floor"]  # the anchor probe ran for the duration before the run
+    assert floor["seconds"] == 0.5 and floor["wakeups"] > 0 and floor["max_ms"] >= floor["p99_ms"] >= 0
+    assert "this machine's own wake-up lateness" in table
+
+
+def test_the_wakeup_probe_sees_a_thread_that_holds_the_interpreter(bench):
+    """The probe's figure is lateness as a sleeping thread meets it: with another thread hogging the GIL and a 30 ms
+    switch interval, a wake-up waits for the interval, so the probe must report a stall far beyond the 5 ms goal."""
+    stop = threading.Event()
+
+    def hog():
+        while not stop.is_set():
+            pass
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.03)
+    thread = threading.Thread(target=hog)
+    thread.start()
+    try:
+        floor = bench.machine_wakeup_floor(0.3, realtime_priority=0)
+    finally:
+        stop.set()
+        thread.join()
+        sys.setswitchinterval(interval)
+    assert floor["wakeups"] >= 1 and floor["max_ms"] > 2 * bench.GOAL_SKEW_MS, floor
 
 
 def test_seconds_is_still_accepted(bench, tmp_path, capsys):
