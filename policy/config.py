@@ -10,8 +10,9 @@ The paper's rows (Tables I-III) and what each variant is:
 - ``3dtacdex_p`` (3DTacDex-P): + pretrained-GAT tactile feature, fused by concatenation (1024-D condition).
 - ``foar`` (FoAR): + tactile feature gated by a contact classifier, p * tac + (1 - p) * a learned "no contact"
   token, concatenated with the visual feature. As in FoAR's code the classifier is its own network on the raw
-  signals (FoAR: an RGB ResNet18 + an MLP on the F/T window; here: MLPs on the observed taxel forces and the observed
-  net force, since our batches carry no image), so its BCE (weight 10) trains only the classifier; the policy loss
+  signals: FoAR's ImageNet ResNet18 on the RGB frame (resized to 224 x 224; ``ContactGatingConfig.image_size``) and,
+  in place of FoAR's MLP on the F/T window, MLPs on the observed taxel forces and the observed net force; so its BCE
+  (weight 10) trains only the classifier (the RGB trunk included); the policy loss
   reaches it through p (FoAR does not detach p). Labels: net-force magnitude above a per-task threshold anywhere in
   the observed + future window; the threshold is chosen from the training data (``contact_threshold_from_data``)
   unless set. At evaluation p >= 0.9 switches to FoAR's contact buffer (``policy.inference``).
@@ -51,6 +52,13 @@ ACTION_DIM = 25  # xyz (3) + rot6d (6) + 16 LEAP joints, normalised
 ACTION_HORIZON = 20  # frames at 5 Hz
 OBS_STEPS = 1  # RISE / AdapTac condition on the current frame only
 FORCE_DIM = FORCE_AXES  # net force (fx, fy, fz) in the camera frame
+# FoAR's classifier image: the whole RGB frame resized (squashed, not cropped) to 224 x 224 by
+# T.Resize((224, 224), antialias=True) on the [0, 1] float tensor, then ImageNet mean/std (FoAR dataset/realworld.py
+# and eval.py ``img_process``). The tiny model (CPU recipe) uses 112: ResNet18 is ~1.8 GFLOPs per 224 x 224 image, and
+# a batch of 8 took 0.89 s forward + backward on one core at 224 against 0.25 s at 112 (measured, 2-core host); the
+# CPU sim camera is 160 x 120, so 112 x 112 keeps most of what it sees while 224 only upsamples it.
+FOAR_CLASSIFIER_IMAGE_SIZE = 224
+TINY_CLASSIFIER_IMAGE_SIZE = 112
 
 
 @dataclass(frozen=True)
@@ -219,10 +227,23 @@ class ContactGatingConfig:
     force_threshold_newton: float | None = None
     taxel_force_hidden: tuple[int, ...] = (128, 256)  # MLP on the observed taxel forces (FoAR: 6*200 -> 128 -> 256)
     net_force_hidden: tuple[int, ...] = (64,)  # MLP on the observed net force
+    # FoAR's RGB branch: an ImageNet ResNet18 (512-D, ``policy.models.image``) on the camera's colour frame resized
+    # to image_size x image_size (FoAR: 224). None leaves the branch out (a classifier on forces alone, no image in
+    # the samples). On by default: it is FoAR's definition of the classifier.
+    image_size: int | None = FOAR_CLASSIFIER_IMAGE_SIZE
+    # torchvision's resnet18 ImageNet weights (IMAGENET1K_V1, resnet18-f37072fd.pth), which FoAR starts from; None:
+    # random weights (the trainer warns loudly). Checkpoints hold the trained weights, so inference never needs it.
+    image_encoder_weights: str | None = None
     loss_weight: float = 10.0  # FoAR's alpha
     eval_probability_threshold: float = 0.9  # FoAR eval.py cls_threshold: p at or above it -> the contact buffer
     reactive_step_m: float = 0.006  # FoAR eval.py epsilon: push along the planned motion while not yet in contact
     reactive_lookahead: int = 5  # actions whose mean position sets the push direction (FoAR: first 5)
+
+    def __post_init__(self):
+        # ResNet18's total stride is 32: below 32 pixels the last stage sees less than one pixel.
+        if self.image_size is not None and self.image_size < 32:
+            raise ValueError(f"contact_gating.image_size must be at least 32 (ResNet18's stride) or null, "
+                             f"got {self.image_size}")
 
 
 @dataclass(frozen=True)
@@ -276,6 +297,11 @@ class PolicyConfig:
     @property
     def uses_tactile(self) -> bool:
         return self.fusion != "vision_only"
+
+    @property
+    def classifier_image_size(self) -> int | None:
+        """Side of the RGB image the samples must carry (FoAR's classifier branch), or None: no image."""
+        return self.contact_gating.image_size if self.fusion == "contact_gating" else None
 
     @property
     def force_horizon(self) -> int:
@@ -337,7 +363,8 @@ def _tiny_parts() -> dict:
         ),
         tactile=TactileConfig(hidden_per_head=4, heads=2, output_dim=32),
         fusion_attention=FusionConfig(hidden_dim=32, feedforward_dim=32),
-        contact_gating=ContactGatingConfig(taxel_force_hidden=(32, 16), net_force_hidden=(16,)),
+        contact_gating=ContactGatingConfig(taxel_force_hidden=(32, 16), net_force_hidden=(16,),
+                                           image_size=TINY_CLASSIFIER_IMAGE_SIZE),
         force_head=ForceHeadConfig(
             future_horizon=4,
             layers=2,

@@ -106,6 +106,12 @@ class DataConfig:
     use_color: bool = False  # AdapTac task configs: use_color false -> 3 features (xyz); true -> 6 (xyz + rgb)
     color_mean: Vec3 = (0.485, 0.456, 0.406)  # ImageNet normalisation of rgb in [0, 1]
     color_std: Vec3 = (0.229, 0.224, 0.225)
+    # ---- FoAR's classifier image ----
+    # Side of the square RGB image each sample carries for FoAR's ResNet18 branch (``classifier_image``, (3, S, S)
+    # uint8: the whole colour frame resized as FoAR does, ``policy.data.extract.classifier_image``); None: no image
+    # (every variant but FoAR). Taken from the model (``PolicyConfig.classifier_image_size``); the cache stores one
+    # image per 5 Hz frame only when it is set.
+    classifier_image_size: int | None = None
     # ---- tactile (3DTacDex canonical features) ----
     taxel_force_scale_newton: float = 50.0  # force channels = reading / 50
     euler_convention: str = "xyz"  # scipy as_euler("xyz") of the pad rotation, / pi
@@ -144,6 +150,8 @@ class DataConfig:
             raise ValueError(f"episode_identity must be 'stat' or 'sha256', got {self.episode_identity!r}")
         if self.taxel_force_scale_newton <= 0 or self.net_force_scale_newton <= 0:
             raise ValueError("force scales must be positive")
+        if self.classifier_image_size is not None and self.classifier_image_size < 1:
+            raise ValueError(f"classifier_image_size must be positive or null, got {self.classifier_image_size}")
 
     # ---- derived ----
     @property
@@ -170,6 +178,7 @@ class DataConfig:
             future_force_horizon=policy_config.force_head.future_horizon,
             use_color=policy_config.vision.encoder.input_dim == 6,
             net_force_scale_newton=policy_config.net_force_scale_newton,
+            classifier_image_size=policy_config.classifier_image_size,
         )
         values.update(overrides)
         return cls(**values)
@@ -177,8 +186,9 @@ class DataConfig:
     # ---- cache identity ----
     def cache_fields(self) -> dict:
         """The fields computed into the per-episode cache; changing any of them rebuilds it. Horizons,
-        normalisation, colour use and augmentation act at load time and keep the cache."""
-        return {
+        normalisation, colour use and augmentation act at load time and keep the cache. The classifier image is
+        listed only when it is on, so caches without images keep their hash (and files)."""
+        fields = {
             "format": CACHE_FORMAT_VERSION,
             "rate_hz": self.rate_hz,
             "camera": self.camera,
@@ -191,6 +201,9 @@ class DataConfig:
             "force_reading_signs": list(self.force_reading_signs),
             "action_source": self.action_source,
         }
+        if self.classifier_image_size is not None:
+            fields["classifier_image_size"] = self.classifier_image_size
+        return fields
 
     def cache_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.cache_fields(), sort_keys=True).encode()).hexdigest()[:16]

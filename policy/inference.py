@@ -39,7 +39,7 @@ from adaptac_collect.session.action_chunks import EnsembleMode, TemporalEnsemble
 from adaptac_collect.session.policy_controller import Observation, PolicyDecision
 from policy.data import forces as force_ops
 from policy.data.cloud import PinholeCamera, cloud_features, cloud_from_rgbd
-from policy.data.extract import decode_cloud_xyz, encode_cloud_offset, hand_model
+from policy.data.extract import classifier_image, decode_cloud_xyz, encode_cloud_offset, hand_model
 from policy.data.normalize import ActionNormalizer
 from policy.data.poses import actions_to_base
 from policy.data.tactile_features import pad_poses_in_camera, tactile_features
@@ -125,12 +125,21 @@ class ObservationBuilder:
         pads = pad_poses_in_camera(self.model, hand_q[None], base_from_tcp[None], self.camera_from_base)[0]
         net = force_ops.net_force(pads[..., :3, :3], readings, cfg.force_reading_signs)
         features = tactile_features(pads, readings, cfg.taxel_force_scale_newton, cfg.euler_convention)
-        return {
+        sample = {
             contract.CLOUD_COORDS: np.ascontiguousarray(cloud.coords, dtype=np.int32),
             contract.CLOUD_FEATS: cloud_features(xyz, cloud.rgb, cfg.use_color, cfg.color_mean, cfg.color_std),
             contract.TACTILE: features.astype(np.float32, copy=False),
             contract.OBS_NET_FORCE: net.astype(np.float32),
         }
+        if cfg.classifier_image_size is not None:  # FoAR's classifier: the colour frame, resized as the cache does
+            if obs.rgbd.color is None:
+                raise ObservationError("FoAR's contact classifier needs the camera's colour image and the frame has "
+                                       "none; stream colour from the camera")
+            try:
+                sample[contract.CLASSIFIER_IMAGE] = classifier_image(obs.rgbd.color, cfg.classifier_image_size)
+            except ValueError as exc:
+                raise ObservationError(str(exc)) from exc
+        return sample
 
 
 # -------------------------------------------------------------------------------------------------- policy
@@ -139,8 +148,11 @@ def _load_configs(state: dict):
     from policy.training.config import policy_config_from_dict
 
     policy_cfg = policy_config_from_dict(state["policy_config"])
-    # The checkpoint holds the trained tactile weights; the pretrained file is not needed (or present) any more.
-    policy_cfg = dataclasses.replace(policy_cfg, tactile=dataclasses.replace(policy_cfg.tactile, pretrained_path=None))
+    # The checkpoint holds the trained tactile and RGB-trunk weights; the pretrained files are not needed (or present)
+    # any more.
+    policy_cfg = dataclasses.replace(
+        policy_cfg, tactile=dataclasses.replace(policy_cfg.tactile, pretrained_path=None),
+        contact_gating=dataclasses.replace(policy_cfg.contact_gating, image_encoder_weights=None))
     return policy_cfg, from_dict(DataConfig, state["data_config"])
 
 

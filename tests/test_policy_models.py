@@ -37,7 +37,9 @@ from policy.models import (
     collate,
     tactile_edge_index,
 )
+from policy.data_config import DataConfig
 from policy.models.attention import MultiheadAttention
+from policy.models.image import ResNet18Features
 from policy.models.ema import ema_decay
 from policy.models.tactile import GATLayer
 from policy.models.vision import ReadoutTransformer, SparsePositionalEncoding, VisualEncoder, tokenize
@@ -59,6 +61,8 @@ def make_sample(cfg: PolicyConfig, g: torch.Generator, contact: bool = False) ->
         obs_net_force=torch.randn(3, generator=g) * force_scale,
         future_net_force=torch.randn(cfg.force_head.future_horizon, 3, generator=g) * force_scale,
         action=torch.rand(cfg.action_head.horizon, 25, generator=g) * 2 - 1,
+        **({"classifier_image": torch.randint(0, 256, (3, size, size), dtype=torch.uint8, generator=g)}
+           if (size := cfg.classifier_image_size) is not None else {}),
     )
 
 
@@ -68,9 +72,10 @@ def make_batch(cfg: PolicyConfig, n: int = 3, seed: int = 0) -> dict:
 
 
 # --------------------------------------------------------------------------------------------- configs
+# The smallest image ResNet18 takes (its total stride): FoAR's RGB branch at a test's cost.
 FOAR_TINY = policy_config("foar", size="tiny",
                           contact_gating=ContactGatingConfig(force_threshold_newton=8.0, taxel_force_hidden=(32, 16),
-                                                             net_force_hidden=(16,)))
+                                                             net_force_hidden=(16,), image_size=32))
 
 
 def tiny_variant(variant: str) -> PolicyConfig:
@@ -85,6 +90,9 @@ def test_each_variant_builds_the_modules_its_paper_row_describes(variant):
     visual, tactile = cfg.vision.readout.hidden_dim, cfg.tactile.output_dim
     assert (model.tactile is None) == (cfg.fusion == "vision_only")
     assert (model.force_head is None) == (cfg.force_target == "none")
+    # FoAR's classifier, and only it, has the RGB ResNet18 and asks the data for an image.
+    has_resnet = any(isinstance(m, ResNet18Features) for m in model.modules())
+    assert has_resnet == (variant == "foar") == (DataConfig.matching(cfg).classifier_image_size is not None)
     film = model.action_head.denoiser.blocks[0].film[1]
     condition = film.in_features - cfg.action_head.step_embed_dim  # the U-Net's FiLM reads [step, condition]
     if cfg.fusion == "force_attention":
@@ -312,10 +320,11 @@ def test_foar_gate_follows_its_own_classifier_on_contact_and_no_contact_inputs()
     gate = ContactGatingFusion(8, 120 * 3, FOAR_TINY.contact_gating)
     visual, tactile = torch.randn(2, 8), torch.randn(2, 8)
     taxels, net = torch.randn(2, 120, 3), torch.randn(2, 3)
+    image = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
     for bias, expected in ((40.0, tactile), (-40.0, gate.no_contact.detach().expand(2, 8))):
         with torch.no_grad():
             gate.head.bias.fill_(bias)  # the classifier saturates: p = 1 (contact) or p = 0 (no contact)
-        fused, info = gate(visual, tactile, taxels, net)
+        fused, info = gate(visual, tactile, taxels, net, image)
         torch.testing.assert_close(fused[:, :8], visual)
         torch.testing.assert_close(fused[:, 8:], expected)
         assert bool((info["contact_probability"] > 0.5).all()) == (bias > 0)
@@ -336,11 +345,42 @@ def test_foar_classifier_learns_contact_from_its_inputs_and_its_bce_trains_no_sh
     opt = torch.optim.Adam(model.fusion.parameters(), lr=1e-2)
     for _ in range(60):
         opt.zero_grad()
-        logit = model.fusion.contact_logit(batch["tactile"][..., 9:12], model._scaled(batch["obs_net_force"]))
+        logit = model.fusion.contact_logit(batch["tactile"][..., 9:12], model._scaled(batch["obs_net_force"]),
+                                           batch["classifier_image"])
         ContactGatingFusion.loss(logit, labels).backward()
         opt.step()
     p = torch.sigmoid(logit.detach())
     assert bool((p[labels] > 0.9).all() and (p[~labels] < 0.1).all()), p
+
+
+def test_foar_classifier_logit_depends_on_the_image_and_its_bce_trains_the_resnet():
+    """FoAR's head reads [ResNet18(image) 512, force branches]: another image, another logit; the BCE's gradient
+    reaches the RGB trunk (FoAR trains it with the classifier) and still no shared encoder."""
+    torch.manual_seed(0)
+    model = AdapTacPolicy(FOAR_TINY)
+    assert model.fusion.head.in_features == 512 + 16 + 16  # ResNet18 + taxel MLP + net-force MLP widths
+    batch = make_batch(FOAR_TINY, n=4, seed=5)
+    assert batch["classifier_image"].shape == (4, 3, 32, 32) and batch["classifier_image"].dtype == torch.uint8
+    visual, tactile = model.encode(batch)
+    _, info = model._fuse(visual, tactile, None, batch)
+    other = dict(batch, classifier_image=255 - batch["classifier_image"])
+    _, other_info = model._fuse(visual, tactile, None, other)
+    assert (info["contact_logit"] - other_info["contact_logit"]).abs().min() > 1e-4
+    ContactGatingFusion.loss(info["contact_logit"], model.contact_labels(batch)).backward()
+    trunk = model.fusion.image_encoder
+    for name in ("conv1", "layer1.0.conv1", "layer4.1.conv2"):
+        assert trunk.get_submodule(name).weight.grad.abs().sum() > 0, name
+    shared = list(model.vision.parameters()) + list(model.tactile.parameters())
+    assert all(p.grad is None or not p.grad.any() for p in shared)
+    # the image has to come with the batch, at the model's size and as uint8
+    with pytest.raises(KeyError, match="classifier_image"):
+        model.compute_loss({k: v for k, v in batch.items() if k != "classifier_image"})
+    with pytest.raises(ValueError, match="image_size"):
+        model.compute_loss(dict(batch, classifier_image=torch.zeros(4, 3, 64, 64, dtype=torch.uint8)))
+    # without the RGB branch the classifier is the force MLPs alone and no image is asked for
+    forces_only = dataclasses.replace(FOAR_TINY, contact_gating=dataclasses.replace(FOAR_TINY.contact_gating,
+                                                                                    image_size=None))
+    assert AdapTacPolicy(forces_only).fusion.image_encoder is None and forces_only.classifier_image_size is None
 
 
 def test_foar_contact_labels_use_the_task_threshold_and_skip_padded_frames():
@@ -358,7 +398,8 @@ def test_foar_contact_labels_use_the_task_threshold_and_skip_padded_frames():
     lower = AdapTacPolicy(dataclasses.replace(FOAR_TINY, contact_gating=dataclasses.replace(
         FOAR_TINY.contact_gating, force_threshold_newton=0.5)))
     assert lower.contact_labels(batch).tolist() == [True, True, True, True]
-    unset = AdapTacPolicy(policy_config("foar", size="tiny"))
+    unset = AdapTacPolicy(dataclasses.replace(FOAR_TINY, contact_gating=dataclasses.replace(
+        FOAR_TINY.contact_gating, force_threshold_newton=None)))
     with pytest.raises(ValueError, match="force_threshold_newton"):
         unset.compute_loss(make_batch(FOAR_TINY))
 

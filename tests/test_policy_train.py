@@ -313,8 +313,9 @@ def test_the_force_scale_and_foars_threshold_come_from_the_data(tmp_path):
     with pytest.warns(UserWarning, match="saturate"):
         Trainer(tiny_config(tmp_path / "fixed", steps=1, **{"model.net_force_scale_newton": 5.0}),
                 dataset=ForceStats(30.0), quiet=True)
-    foar = Trainer(tiny_config(tmp_path / "foar", steps=1, **{"model.variant": "foar"}),
-                   dataset=ForceStats(30.0, threshold_newton=6.5), quiet=True)
+    with pytest.warns(UserWarning, match="RANDOM weights"):  # FoAR's RGB trunk without its ImageNet weights
+        foar = Trainer(tiny_config(tmp_path / "foar", steps=1, **{"model.variant": "foar"}),
+                       dataset=ForceStats(30.0, threshold_newton=6.5), quiet=True)
     assert foar.policy.cfg.contact_gating.force_threshold_newton == 6.5
     with pytest.raises(ValueError, match="no force spread"):
         Trainer(tiny_config(tmp_path / "none", steps=1, **{"model.variant": "foar"}), dataset=ForceStats(0.0),

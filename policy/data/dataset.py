@@ -23,6 +23,11 @@ future_net_force_is_pad  (n,) bool       beyond the episode (or trim) end: repea
 action                   (k, 25) float32 normalised actions at t+1 .. t+k (k = action_horizon)
 action_is_pad            (k,) bool       beyond the episode (or trim) end: repeats the last action
 pad_valid                (8,) bool       pads whose reading was valid (invalid pads carry zero force)
+classifier_image         (3, S, S) uint8 FoAR only (``DataConfig.classifier_image_size`` = S, from the model): the
+                                         colour frame resized to S x S as FoAR does (``extract.classifier_image``);
+                                         never moved by the SE(3) augmentation (FoAR's is not either); colour
+                                         jitter (``AugmentationConfig``'s factors, the cloud's draws when use_color
+                                         is on) as FoAR's aug_jitter, on the stored S x S image, hue not jittered
 episode_index            () int64        index into ``dataset.episodes``
 frame_index              () int64        frame t in that episode's cache
 ======================== =============== =====================================================================
@@ -53,7 +58,14 @@ from policy.data.allocator import retain_freed_memory_in_worker
 from policy.data.cache import ArrayFile, CacheFileError, cache_path, episode_key, write_arrays
 from policy.data.collate import CLOUD_COORDS, CLOUD_FEATS
 from policy.data.cloud import cloud_features, voxelize
-from policy.data.extract import CACHE_ARRAYS, EpisodeDataError, decode_cloud_xyz, extract_episode, hand_model
+from policy.data.extract import (
+    CLASSIFIER_IMAGE_ARRAY,
+    EpisodeDataError,
+    decode_cloud_xyz,
+    extract_episode,
+    hand_model,
+    required_arrays,
+)
 from policy.data.forces import contact_threshold_from_data
 from policy.data.normalize import ActionNormalizer
 from policy.data.poses import transform_actions
@@ -152,7 +164,7 @@ def prepare_cache(episodes, cache_dir, config: DataConfig, workers: int = 1) -> 
         entry = EpisodeEntry(Path(path), trim, window, target)
         if target.exists():
             try:
-                if all(name in ArrayFile(target) for name in CACHE_ARRAYS):
+                if all(name in ArrayFile(target) for name in required_arrays(config)):
                     report.reused.append(entry.path)
                     entries.append(entry)
                     continue
@@ -348,6 +360,7 @@ class PolicyDataset(Dataset):
         start, stop = f["cloud_offsets"][t], f["cloud_offsets"][t + 1]
         coords, rgb = f["cloud_coords"][start:stop], f["cloud_rgb"][start:stop]
         xyz = decode_cloud_xyz(coords, f["cloud_subvoxel"][start:stop], cfg.voxel_size_m)
+        image = np.array(f[CLASSIFIER_IMAGE_ARRAY][t]) if cfg.classifier_image_size is not None else None
         if self.augment:
             retain_freed_memory_in_worker()  # a worker page-faulted its freed temporaries back in every sample
             rng = self._generator()
@@ -355,7 +368,12 @@ class PolicyDataset(Dataset):
             if cfg.augmentation.rotation_center == "centroid":
                 centroid = xyz.mean(axis=0, dtype=np.float64) if len(xyz) else np.zeros(3)
             transform = aug.sample_transform(rng, cfg.augmentation, centroid)
+            # FoAR jitters the colour frame once and builds both the cloud's colours and the classifier image from
+            # it: replaying the cloud's draws gives the image the same factors.
+            before_cloud_jitter = rng.bit_generator.state if image is not None else None
             colors = aug.jitter_colors(rng, rgb, cfg.augmentation) if cfg.use_color else None
+            if image is not None and cfg.augmentation.color_jitter_probability > 0:
+                image = self._jittered_image(image, rng, before_cloud_jitter if cfg.use_color else None)
             coords, xyz, colors, _ = voxelize(aug.transform_points(transform, xyz), colors, cfg.voxel_size_m,
                                               reduce="first")
             rgb = colors
@@ -378,4 +396,17 @@ class PolicyDataset(Dataset):
             "pad_valid": np.array(f["pad_valid"][t]),
             "episode_index": np.int64(e),
             "frame_index": np.int64(t),
+            **({CLASSIFIER_IMAGE_ARRAY: image} if image is not None else {}),
         }
+
+    def _jittered_image(self, image: np.ndarray, rng: np.random.Generator, replay_state: dict | None) -> np.ndarray:
+        """FoAR's colour jitter of the classifier image (its train split with aug_jitter; never a geometric
+        transform: FoAR's _augmentation moves clouds, TCPs and forces only), with AugmentationConfig's factors.
+        ``replay_state``: the generator state the cloud's jitter started from (same factors), else ``rng`` draws."""
+        if replay_state is not None:
+            rng = np.random.Generator(type(rng.bit_generator)())
+            rng.bit_generator.state = replay_state
+        pixels = np.ascontiguousarray(image.transpose(1, 2, 0)).reshape(-1, 3)
+        jittered = aug.jitter_colors(rng, pixels, self.config.augmentation)
+        size = image.shape[1]
+        return np.rint(jittered).astype(np.uint8).reshape(size, size, 3).transpose(2, 0, 1).copy()

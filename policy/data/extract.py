@@ -25,6 +25,8 @@ net_force        (T, 3) float32   net force on the hand, camera frame, newtons
 action           (T, 25) float32  commanded TCP (camera frame) + 16 joint targets, not normalised
 state            (T, 25) float32  measured TCP (camera frame) + 16 joint positions
 skew_ms          (T, S) float32   sample time - message time per topic of ``meta["skew_topics"]`` (NaN: none)
+classifier_image (T, 3, S, S) u8  only with ``DataConfig.classifier_image_size`` = S (FoAR): the colour frame
+                                  resized to S x S (``classifier_image``); zeros where obs_valid is False
 ================ ================ ==============================================================================
 """
 
@@ -51,6 +53,34 @@ from retarget.hand_model import JOINT_NAMES, LeapHandModel
 CACHE_ARRAYS = ("time_ns", "obs_valid", "force_valid", "action_valid", "cloud_offsets", "cloud_coords",
                 "cloud_subvoxel", "cloud_rgb", "pad_poses", "taxel_forces", "pad_valid", "tactile", "net_force",
                 "action", "state", "skew_ms")
+
+CLASSIFIER_IMAGE_ARRAY = "classifier_image"
+
+
+def required_arrays(config: DataConfig) -> tuple[str, ...]:
+    """The arrays a current cache file of ``config`` holds."""
+    return CACHE_ARRAYS + ((CLASSIFIER_IMAGE_ARRAY,) if config.classifier_image_size is not None else ())
+
+
+def classifier_image(color: np.ndarray, size: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB frame -> (3, size, size) uint8: the image FoAR's ResNet18 sees, before normalisation.
+
+    FoAR (dataset/realworld.py and eval.py ``img_process``): ``T.ToTensor()`` (uint8 HWC -> float CHW in [0, 1]),
+    ``T.Resize((224, 224), antialias=True)`` (the whole frame squashed to a square: no crop, aspect ratio not kept;
+    bilinear with antialiasing, which for tensors is ``F.interpolate(..., "bilinear", antialias=True)``), then
+    ``T.Normalize(IMG_MEAN, IMG_STD)``. The same resize here, rounded back to uint8 (at most half a grey level from
+    FoAR's float image) so the cache and the wire stay 4x smaller; the model normalises. Training (the cache) and
+    inference (``policy.inference.ObservationBuilder``) both call this function."""
+    import torch
+    import torch.nn.functional as F
+
+    color = np.asarray(color)
+    if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
+        raise ValueError(f"the colour frame must be (H, W, 3) uint8 RGB; got {color.shape} {color.dtype}")
+    pixels = torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1)[None].to(torch.float32) / 255.0
+    resized = F.interpolate(pixels, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+    return (resized[0] * 255.0).round_().clamp_(0, 255).to(torch.uint8).numpy()
+
 
 # A voxel's mean point is stored as its offset inside the voxel in 1/256 steps (0.02 mm at 5 mm voxels) and
 # decoded at the step's centre, so it always floors back to its voxel: 12 bytes a voxel instead of 27.
@@ -217,6 +247,13 @@ def extract_episode(path, config: DataConfig) -> tuple[dict[str, np.ndarray], di
                 )
         action_topics = _action_topics(path, counts, config.action_source)
         has_color = counts.get(color_topic, 0) > 0
+        image_size = config.classifier_image_size
+        if image_size is not None and not has_color:
+            raise EpisodeDataError(
+                path,
+                f"FoAR's classifier needs the camera's colour images ({color_topic}) and the episode has none",
+                "record with the RGB stream on, or train FoAR without its RGB branch (contact_gating.image_size: null)",
+            )
         side = episode.info.hand_side
         try:
             model = hand_model(side)
@@ -232,6 +269,8 @@ def extract_episode(path, config: DataConfig) -> tuple[dict[str, np.ndarray], di
 
         obs_topics = [depth_topic, schema.TOPIC_TACTILE, schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE]
         topics = obs_topics + ([color_topic] if has_color else []) + action_topics
+        # The classifier reads the colour frame itself: it must be as fresh as the depth it is paired with.
+        fresh_topics = obs_topics + ([color_topic] if image_size is not None else [])
         try:
             samples = episode.aligned(config.rate_hz, topics, mode="previous")
         except EpisodeError as exc:
@@ -250,6 +289,7 @@ def extract_episode(path, config: DataConfig) -> tuple[dict[str, np.ndarray], di
         action_base[:, 3] = action_base[:, 7] = 1.0  # identity rotation where no action exists (kept invalid)
         skew_ms = np.full((n, len(topics)), np.nan, np.float32)
         clouds = []
+        images = np.zeros((n, 3, image_size, image_size), np.uint8) if image_size is not None else None
         reasons = {"missing_topic": 0, "stale": 0, "non_finite_state": 0}
         max_skew_ns = config.max_observation_skew_s * 1e9
         for j, sample in enumerate(samples):
@@ -276,7 +316,7 @@ def extract_episode(path, config: DataConfig) -> tuple[dict[str, np.ndarray], di
                     readings[j], pad_valid[j] = force_ops.clean_tactile(raw, valid)
                 force_valid[j] = state_ok and tactile_ok
                 present = all(t in m for t in obs_topics) and (not has_color or color_topic in m)
-                fresh = present and all(sample.skew_ns[t] <= max_skew_ns for t in obs_topics)
+                fresh = present and all(sample.skew_ns[t] <= max_skew_ns for t in fresh_topics)
                 if not present:
                     reasons["missing_topic"] += 1
                 elif not fresh:
@@ -286,6 +326,8 @@ def extract_episode(path, config: DataConfig) -> tuple[dict[str, np.ndarray], di
                     depth = codec.decode_depth(m[depth_topic].message)
                     DEPTH_FRAMES_DECODED += 1
                     color = codec.decode_color(m[color_topic].message) if has_color else None
+                    if images is not None:
+                        images[j] = classifier_image(color, image_size)
                     clouds.append(
                         cloud_from_rgbd(
                             depth, color, camera, config.workspace_min_m, config.workspace_max_m, config.voxel_size_m
@@ -329,6 +371,8 @@ def extract_episode(path, config: DataConfig) -> tuple[dict[str, np.ndarray], di
             "state": state.astype(np.float32),
             "skew_ms": skew_ms,
         }
+        if images is not None:
+            arrays[CLASSIFIER_IMAGE_ARRAY] = images
         valid_actions = action_camera[action_valid]
         meta = {
             "episode_id": episode.info.episode_id,

@@ -15,6 +15,9 @@ action_is_pad      (H_a,) bool, optional    action frames past the episode end (
 future_net_force_is_pad (H_f,) bool, opt.   future force frames past the end or without a valid reading (left out
                                             of the force loss and of FoAR's contact labels)
 contact_label      () bool, optional        FoAR contact label; derived from the forces when absent
+classifier_image   (3, S, S) uint8, FoAR    the camera's RGB frame resized to S x S (``PolicyConfig.
+                                            classifier_image_size``; FoAR: 224) for the classifier's ResNet18, which
+                                            scales it to [0, 1] and applies ImageNet's mean/std; only FoAR's samples
 ================== ======================== =====================================================================
 
 The taxel graph is fixed (4-neighbour grid per pad) and lives in the model, so samples do not carry it.
@@ -39,10 +42,19 @@ ACTION = "action"
 CONTACT_LABEL = "contact_label"
 ACTION_IS_PAD = "action_is_pad"
 FUTURE_NET_FORCE_IS_PAD = "future_net_force_is_pad"
+CLASSIFIER_IMAGE = "classifier_image"
 BATCH_SIZE = "batch_size"
 
 BOOL_KEYS = (CONTACT_LABEL, ACTION_IS_PAD, FUTURE_NET_FORCE_IS_PAD)
-_STACKED_KEYS = (TACTILE, OBS_NET_FORCE, FUTURE_NET_FORCE, ACTION, *BOOL_KEYS)
+UINT8_KEYS = (CLASSIFIER_IMAGE,)  # stays uint8 on the wire (4x smaller); the model converts it
+_STACKED_KEYS = (TACTILE, OBS_NET_FORCE, FUTURE_NET_FORCE, ACTION, *BOOL_KEYS, *UINT8_KEYS)
+
+
+def stacked_dtype(key: str) -> torch.dtype:
+    """The dtype of a stacked key in a batch."""
+    if key in BOOL_KEYS:
+        return torch.bool
+    return torch.uint8 if key in UINT8_KEYS else torch.float32
 
 
 def _as_tensor(value: Any, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -71,8 +83,7 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             continue
         if not all(present):
             raise KeyError(f"key {key!r} is present in some samples but not all")
-        dtype = torch.bool if key in BOOL_KEYS else torch.float32
-        batch[key] = torch.stack([_as_tensor(s[key], dtype) for s in samples])
+        batch[key] = torch.stack([_as_tensor(s[key], stacked_dtype(key)) for s in samples])
     return batch
 
 

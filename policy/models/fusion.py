@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from policy.config import FORCE_DIM, ContactGatingConfig, FusionConfig
+from policy.models.image import IMAGE_FEATURE_DIM, ResNet18Features
 
 VISUAL, TACTILE = 0, 1  # order of the two memory tokens, and of the returned attention weights
 
@@ -100,28 +101,40 @@ class ContactGatingFusion(nn.Module):
     """FoAR: p = sigmoid(classifier(raw observed signals)); tactile' = p * tactile + (1 - p) * a learned no-contact
     token; condition = [visual, tactile'].
 
-    The classifier is its own network, as FoAR's ``MultimodalResNetBinaryClassifier`` is: an MLP on the observed taxel
+    The classifier is its own network, as FoAR's ``MultimodalResNetBinaryClassifier`` is: FoAR's ImageNet ResNet18 on
+    the RGB image (512-D, ``policy.models.image``; ``cfg.image_size`` None leaves it out), an MLP on the observed taxel
     forces (the tactile counterpart of FoAR's MLP on the flattened F/T window) and one on the observed net force,
-    concatenated -> Linear -> logit. It reads no shared encoder, so its BCE trains it alone; p is not detached in the
-    gating (nor in FoAR), so the policy loss reaches it too. FoAR's RGB ResNet18 branch is left out: our batches carry
-    no image."""
+    concatenated -> Linear -> logit (FoAR: [ResNet 512, F/T MLP 256] -> Linear(768, 1)). It reads no shared encoder,
+    so its BCE trains it alone (the ResNet included, as in FoAR); p is not detached in the gating (nor in FoAR), so the
+    policy loss reaches it too."""
 
     def __init__(self, tactile_dim: int, taxel_force_dim: int, cfg: ContactGatingConfig):
         super().__init__()
+        self.image_size = cfg.image_size
+        self.image_encoder = ResNet18Features(cfg.image_encoder_weights) if cfg.image_size is not None else None
+        image_width = IMAGE_FEATURE_DIM if self.image_encoder is not None else 0
         self.taxel_branch, taxel_width = _mlp_stack(taxel_force_dim, cfg.taxel_force_hidden)
         self.force_branch, force_width = _mlp_stack(FORCE_DIM, cfg.net_force_hidden)
-        self.head = nn.Linear(taxel_width + force_width, 1)
+        self.head = nn.Linear(image_width + taxel_width + force_width, 1)
         self.no_contact = nn.Parameter(torch.randn(tactile_dim) * 0.02)  # FoAR's flat_embed
 
-    def contact_logit(self, taxel_forces: torch.Tensor, net_force: torch.Tensor) -> torch.Tensor:
-        """taxel_forces (B, 120, 3) as the tactile input holds them, net_force (B, 3) in the model's scale -> (B,)."""
-        features = torch.cat([self.taxel_branch(taxel_forces.flatten(1)), self.force_branch(net_force)], dim=-1)
-        return self.head(features)[:, 0]
+    def contact_logit(
+        self, taxel_forces: torch.Tensor, net_force: torch.Tensor, image: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """taxel_forces (B, 120, 3) as the tactile input holds them, net_force (B, 3) in the model's scale, image
+        (B, 3, S, S) uint8 RGB (the RGB branch only) -> (B,)."""
+        features = [self.taxel_branch(taxel_forces.flatten(1)), self.force_branch(net_force)]
+        if self.image_encoder is not None:
+            if image is None:
+                raise ValueError("FoAR's classifier has its RGB branch (contact_gating.image_size) but got no image")
+            features.insert(0, self.image_encoder(image))
+        return self.head(torch.cat(features, dim=-1))[:, 0]
 
     def forward(
-        self, visual: torch.Tensor, tactile: torch.Tensor, taxel_forces: torch.Tensor, net_force: torch.Tensor
+        self, visual: torch.Tensor, tactile: torch.Tensor, taxel_forces: torch.Tensor, net_force: torch.Tensor,
+        image: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        logit = self.contact_logit(taxel_forces, net_force)
+        logit = self.contact_logit(taxel_forces, net_force, image)
         p = torch.sigmoid(logit)[:, None]
         gated = p * tactile + (1 - p) * self.no_contact
         return torch.cat([visual, gated], dim=-1), {"contact_logit": logit, "contact_probability": p[:, 0]}

@@ -21,7 +21,8 @@ class AdapTacPolicy(nn.Module):
     ``compute_loss(batch)`` returns (loss, metrics); ``predict_action(obs)`` returns (action chunk (B, H_a, 25),
     info) with info["attention"] = (B, 2) [visual, tactile] weights (FGAF variants, else None),
     info["predicted_force"] = (B, H, 3) newtons (variants with a force head, else None) and, for FoAR,
-    info["contact_probability"] = (B,). Batches follow ``policy.models.batch``.
+    info["contact_probability"] = (B,). Batches follow ``policy.models.batch``; FoAR's carry ``classifier_image``
+    (its classifier's RGB branch) and no other variant reads one.
 
     The guide force (variants whose query holds predicted forces) comes from one function in training and in use,
     ``force_guide``: DDIM sampling of the force head in eval mode (no dropout), clipped to the sampler's range, with no
@@ -68,6 +69,17 @@ class AdapTacPolicy(nn.Module):
                 raise KeyError(f"variant {self.cfg.name!r} needs 'obs_net_force' (B, 3) in the batch")
             if tuple(batch[keys.OBS_NET_FORCE].shape) != (b, FORCE_DIM):
                 raise ValueError(f"obs_net_force must be ({b}, 3); got {tuple(batch[keys.OBS_NET_FORCE].shape)}")
+        size = self.cfg.classifier_image_size
+        if size is not None:
+            if keys.CLASSIFIER_IMAGE not in batch:
+                raise KeyError(f"variant {self.cfg.name!r} needs 'classifier_image' (B, 3, {size}, {size}) uint8 for "
+                               "FoAR's RGB branch; build the data with DataConfig.matching(policy config), which "
+                               "sets classifier_image_size (or set contact_gating.image_size: null for no RGB branch)")
+            image = batch[keys.CLASSIFIER_IMAGE]
+            if tuple(image.shape) != (b, 3, size, size) or image.dtype != torch.uint8:
+                raise ValueError(f"classifier_image must be ({b}, 3, {size}, {size}) uint8; got "
+                                 f"{tuple(image.shape)} {image.dtype} (the data's classifier_image_size differs from "
+                                 "the model's contact_gating.image_size?)")
         if not training:
             return
         head = self.cfg.action_head
@@ -133,7 +145,8 @@ class AdapTacPolicy(nn.Module):
             return self.fusion(visual, tactile, guide)
         if isinstance(self.fusion, ContactGatingFusion):
             taxel_forces = batch[keys.TACTILE][..., TAXEL_FORCE_CHANNELS]
-            return self.fusion(visual, tactile, taxel_forces, self._scaled(batch[keys.OBS_NET_FORCE]))
+            return self.fusion(visual, tactile, taxel_forces, self._scaled(batch[keys.OBS_NET_FORCE]),
+                               batch.get(keys.CLASSIFIER_IMAGE))
         return self.fusion(visual, tactile)
 
     def contact_labels(self, batch: Mapping[str, Any]) -> torch.Tensor:

@@ -25,6 +25,7 @@ MODEL_KEYS = (
     contract.CONTACT_LABEL,
     contract.ACTION_IS_PAD,
     contract.FUTURE_NET_FORCE_IS_PAD,
+    contract.CLASSIFIER_IMAGE,
 )
 STACKED_KEYS = tuple(k for k in MODEL_KEYS if k not in (contract.CLOUD_COORDS, contract.CLOUD_FEATS))
 
@@ -47,7 +48,7 @@ def model_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
     for key in STACKED_KEYS:
         if key in batch:
             value = batch[key]
-            out[key] = value.to(torch.bool) if key in contract.BOOL_KEYS else value.to(torch.float32)
+            out[key] = value.to(contract.stacked_dtype(key))
     return out
 
 

@@ -24,7 +24,8 @@ from policy.data_config import WORKSPACE_PRESETS, DataConfig
 from policy.models.ema import EMAConfig
 
 # DataConfig fields that are derived from the model (DataConfig.matching) and may not be set by hand.
-MODEL_DERIVED_DATA_FIELDS = ("action_horizon", "future_force_horizon", "use_color", "net_force_scale_newton")
+MODEL_DERIVED_DATA_FIELDS = ("action_horizon", "future_force_horizon", "use_color", "net_force_scale_newton",
+                             "classifier_image_size")
 DEVICES = ("auto", "cpu", "cuda")
 PRETRAIN_AUTO = "auto"  # model.tactile_pretrained: pretrain the tactile encoder as the run's first step
 # PyYAML (YAML 1.1) reads 3e-4 as a string (it wants 3.0e-4); such strings are read as the numbers they spell.
@@ -41,6 +42,9 @@ class ModelSection:
     tactile_pretrained: str | None = None
     # Newtons per model unit of the net forces; null: from the dataset's largest net force (force_scale_from_data).
     net_force_scale_newton: float | None = None
+    # FoAR's RGB ResNet18 starts from this torchvision ImageNet state dict (resnet18-f37072fd.pth, IMAGENET1K_V1), as
+    # FoAR's does; null = random weights (warned at the start of training). Sets contact_gating.image_encoder_weights.
+    image_encoder_weights: str | None = None
     # Nested PolicyConfig fields replaced after the variant is built, e.g. {"force_head": {"future_horizon": 10}}.
     overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -190,8 +194,9 @@ def load_train_config(path: str | Path | None = None, overrides: list[str] | Non
     derived = sorted(set((data.get("data") or {}).get("config") or {}) & set(MODEL_DERIVED_DATA_FIELDS))
     if derived:
         raise config_io.ConfigError(
-            f"data.config.{derived[0]} is taken from the model (horizons, colour, force scale); remove it and set "
-            "the model instead (model.overrides, e.g. action_head.horizon)"
+            f"data.config.{derived[0]} is taken from the model (horizons, colour, force scale, FoAR's image size); "
+            "remove it and set the model instead (model.overrides, e.g. action_head.horizon or "
+            "contact_gating.image_size)"
         )
     try:
         return config_io.from_dict(TrainConfig, data)
@@ -239,6 +244,9 @@ def policy_config_from_dict(values: dict) -> PolicyConfig:
                              ("contact_gating", "classifier_hidden")):
         if isinstance(values.get(section), dict):
             values[section].pop(retired, None)
+    gating = values.get("contact_gating")
+    if isinstance(gating, dict) and "image_size" not in gating:
+        gating["image_size"] = None  # saved before FoAR's RGB branch existed: a classifier on forces alone
     return config_io.from_dict(PolicyConfig, values)
 
 
@@ -250,6 +258,11 @@ def build_policy_config(config: TrainConfig, with_pretrained: bool = True) -> Po
     pretrained = m.tactile_pretrained if with_pretrained and m.tactile_pretrained != PRETRAIN_AUTO else None
     tactile = dataclasses.replace(cfg.tactile, learning_rate=config.optimizer.tactile_lr, pretrained_path=pretrained)
     cfg = dataclasses.replace(cfg, learning_rate=config.optimizer.lr, tactile=tactile)
+    if m.image_encoder_weights is not None or not with_pretrained:
+        # A resumed run takes every weight from its checkpoint, the RGB trunk's too.
+        weights = m.image_encoder_weights if with_pretrained else None
+        cfg = dataclasses.replace(cfg, contact_gating=dataclasses.replace(cfg.contact_gating,
+                                                                          image_encoder_weights=weights))
     if m.net_force_scale_newton is not None:
         cfg = dataclasses.replace(cfg, net_force_scale_newton=float(m.net_force_scale_newton))
     return cfg

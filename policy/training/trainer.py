@@ -129,6 +129,8 @@ class Trainer:
         if resume_state is None and config.model.tactile_pretrained == PRETRAIN_AUTO and self.policy_config.uses_tactile:
             self.policy_config = self._pretrain_tactile(self.policy_config)
         self._warn_if_tactile_untrained()
+        if resume_state is None:
+            self._warn_if_image_encoder_untrained()
 
         w, b = self.ctx.world_size, config.batch_size
         self.global_batch = w * b
@@ -266,11 +268,28 @@ class Trainer:
             warnings.warn(message, stacklevel=2)
             self.log("WARNING: " + message)
 
+    def _warn_if_image_encoder_untrained(self) -> None:
+        """FoAR's RGB ResNet18 starts from ImageNet weights; a run without them is not FoAR as published."""
+        from policy.models.image import TORCHVISION_WEIGHTS_FILE, TORCHVISION_WEIGHTS_URL
+
+        cfg = self.policy_config
+        if cfg.classifier_image_size is None or cfg.contact_gating.image_encoder_weights:
+            return
+        message = (f"FoAR's contact classifier uses an ImageNet-pretrained ResNet18 on the RGB image; this run starts "
+                   f"that RGB branch from RANDOM weights. Set model.image_encoder_weights to torchvision's resnet18 "
+                   f"IMAGENET1K_V1 state dict, {TORCHVISION_WEIGHTS_FILE} ({TORCHVISION_WEIGHTS_URL}), to train "
+                   f"FoAR as published")
+        warnings.warn(message, stacklevel=2)
+        self.log("WARNING: " + message)
+
     def _restore(self, state: dict) -> None:
+        # Pretrained-weight files only initialise a fresh run; a resumed one takes every weight from its checkpoint.
         built = dataclasses.asdict(dataclasses.replace(
             self.policy_config, tactile=dataclasses.replace(self.policy_config.tactile, pretrained_path=None)))
         saved = dataclasses.asdict(policy_config_from_dict(state["policy_config"]))
         saved["tactile"]["pretrained_path"] = None
+        for values in (built, saved):
+            values["contact_gating"]["image_encoder_weights"] = None
         if built != saved:
             raise ckpt.CheckpointError(
                 f"{state['path']} holds a different model than this config builds; resume with the config it was "
