@@ -1,5 +1,5 @@
-# Paper row "FoAR" (variant foar): + tactile gated by a contact classifier (its own MLPs on the observed taxel forces
-#   and net force); contact labels from a per-task net-force threshold chosen from the data at the start of training
+# Paper row "FoAR" (variant foar): + tactile gated by a contact classifier (its own network: FoAR's ResNet18 on the
+#   224 x 224 RGB frame plus MLPs on the observed taxel forces and net force); contact labels from a per-task net-force threshold chosen from the data at the start of training
 #   (Otsu's split of the force magnitudes; set model.overrides.contact_gating.force_threshold_newton to fix it), and
 #   FoAR's evaluation-time switch to the contact buffer at p >= 0.9.
 # Full-size model and the released training recipe (POLICY.md: AdapTac/RISE train.py). Train with
@@ -15,6 +15,9 @@ model:
   # unlabelled ones included; see tactile_pretraining) as the run's first step; or the path of an encoder from
   # `adaptac-collect pretrain-tactile`. null = random, which with tactile_lr 1e-5 stays nearly random (warned).
   tactile_pretrained: auto
+  # FoAR's RGB ResNet18 starts from torchvision's ImageNet weights: the path of resnet18-f37072fd.pth (IMAGENET1K_V1,
+  # https://download.pytorch.org/models/resnet18-f37072fd.pth). null = random weights (warned at the start).
+  image_encoder_weights: null
 data:
   dataset_root: episodes
   cache_dir: cache

@@ -54,9 +54,11 @@ OBS_STEPS = 1  # RISE / AdapTac condition on the current frame only
 FORCE_DIM = FORCE_AXES  # net force (fx, fy, fz) in the camera frame
 # FoAR's classifier image: the whole RGB frame resized (squashed, not cropped) to 224 x 224 by
 # T.Resize((224, 224), antialias=True) on the [0, 1] float tensor, then ImageNet mean/std (FoAR dataset/realworld.py
-# and eval.py ``img_process``). The tiny model (CPU recipe) uses 112: ResNet18 is ~1.8 GFLOPs per 224 x 224 image, and
-# a batch of 8 took 0.89 s forward + backward on one core at 224 against 0.25 s at 112 (measured, 2-core host); the
-# CPU sim camera is 160 x 120, so 112 x 112 keeps most of what it sees while 224 only upsamples it.
+# and eval.py ``img_process``). The tiny model (CPU recipe, paper_tables --mode cpu) uses 112: ResNet18 is ~1.8 GFLOPs
+# per 224 x 224 image, and a tiny FoAR training step (batch 8, AdamW) took 35 ms without the RGB branch, 340 ms with
+# it at 112 and 950 ms at 224 on one core (210 / 560 ms on two; measured on the shared 2-core host); the CPU sim
+# camera is 160 x 120, so 112 x 112 keeps most of what it sees while 224 only upsamples it. The ResNet keeps its full
+# widths in the tiny model: it is FoAR's ImageNet network.
 FOAR_CLASSIFIER_IMAGE_SIZE = 224
 TINY_CLASSIFIER_IMAGE_SIZE = 112
 
