@@ -2,6 +2,7 @@
 
     python benchmarks/sim_experts.py                 # 30 seeds per task (the bar: expert >= 90 %)
     python benchmarks/sim_experts.py --seeds 5 --tasks flip
+    python benchmarks/sim_experts.py --fumble-probability 1 --modes expert   # every first attempt fumbled
 
 In-process, lockstep, no camera (the check needs no pixels): `adaptac_collect.sim.tasks.rollout.scripted_rollout`.
 Prints a markdown table: success with its 95 % Wilson interval, mean steps to success (5 Hz), mean expert attempts
@@ -28,11 +29,12 @@ PASS_RATE = 0.9  # the issue's bar for each expert
 OVER_THE_SHOULDER_CAMERA = ((0.02, -0.22, 0.62), (0.52, 0.0, 0.02))
 
 
-def measure(task: str, mode: str, seeds: range) -> dict:
+def measure(task: str, mode: str, seeds: range, fumble_probability: float = 0.0) -> dict:
     wins, steps, attempts, failures = 0, [], [], []
     started = time.perf_counter()
     for seed in seeds:
-        outcome, _, tries = scripted_rollout(TaskConfig(name=task), seed, mode)
+        config = TaskConfig(name=task, expert_fumble_probability=fumble_probability)
+        outcome, _, tries = scripted_rollout(config, seed, mode)
         wins += outcome.success
         attempts.append(tries)
         if outcome.success:
@@ -52,11 +54,18 @@ def main(argv=None) -> int:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
     parser.add_argument("--json", help="also write the rows to this file")
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES),
+                        help="controllers to run (default all: expert, nothing, open_hand)")
+    parser.add_argument("--fumble-probability", type=float, default=0.0,
+                        help="task.expert_fumble_probability: the share of first attempts fumbled (the expert then "
+                             "recovers); 0 = the demonstrations as recorded for the paper tables")
     parser.add_argument("--occlusion-seeds", type=int, default=5,
                         help="flip episodes rendered to measure how much of the sponge the hand hides (0: skip)")
     args = parser.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    rows = [measure(task, mode, seeds) for task in args.tasks for mode in MODES] if args.seeds > 0 else []
+    rows = ([measure(task, mode, seeds, args.fumble_probability) for task in args.tasks for mode in args.modes]
+            if args.seeds > 0 else [])
+    print(f"expert_fumble_probability {args.fumble_probability:g}")
     print("| task | controller | success | 95 % Wilson | mean steps to success | mean attempts | s / episode |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
@@ -77,7 +86,10 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps({"rows": rows, **extra}, indent=2))
     ok = all(r["rate"] >= PASS_RATE for r in rows if r["mode"] == "expert") and \
         all(r["successes"] == 0 for r in rows if r["mode"] != "expert")
-    print("PASS" if ok else "FAIL", f"(expert >= {100 * PASS_RATE:.0f} %, nothing and open hand 0 %)")
+    bars = ([f"expert >= {100 * PASS_RATE:.0f} %"] if "expert" in args.modes else []) + \
+        ([f"{' and '.join(m.replace('_', ' ') for m in args.modes if m != 'expert')} 0 %"]
+         if set(args.modes) - {"expert"} else [])
+    print("PASS" if ok else "FAIL", f"({', '.join(bars)})")
     return 0 if ok else 1
 
 

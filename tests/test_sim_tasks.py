@@ -19,6 +19,7 @@ from adaptac_collect.sim import SimRig, SimRigConfig
 from adaptac_collect.sim.config import DepthNoiseConfig, ObjectSpec
 from adaptac_collect.sim.depth_noise import apply_depth_noise
 from adaptac_collect.sim.tasks import PAPER_TASKS, TaskConfig, TaskError, make_task
+from adaptac_collect.sim.tasks.base import _stable_hash
 from adaptac_collect.sim.tasks.rollout import TICK_S, drive, scripted_rollout
 
 
@@ -73,6 +74,8 @@ def test_bad_task_names_and_object_configs_are_named():
         ObjectSpec("sponge", "box", (0.05, 0.03, 0.01), (0.5, 0, 0.01), friction=0.0)
     with pytest.raises(ConfigError, match="task.box: hinged box 'box': open_stop_rad must lie past the vertical"):
         load_record_config(None, ["task.box={open_stop_rad: 1.2}"])
+    with pytest.raises(TaskError, match=r"expert_fumble_probability must be in \[0, 1\], got 1.5"):
+        TaskConfig(name="flip", expert_fumble_probability=1.5)
     big = ObjectSpec("slab", "box", (0.3, 0.3, 0.01), (0.5, 0, 0.01))
     with pytest.raises(TaskError, match="does not fit the 35 cm workspace"):
         make_task(TaskConfig(name="flip", object=big)).rig_config(SimRigConfig(), 0)
@@ -120,7 +123,9 @@ SMALL = ("--set", "sim.image_width=96", "--set", "sim.image_height=72", "--set",
 
 @pytest.mark.slow
 def test_recorded_expert_episodes_are_labelled_by_index_from_their_task_check(tmp_path):
-    _cli("record", "--rig", "sim", "--task", "reorient", "--out", str(tmp_path), *SMALL)
+    # a demonstration whose first attempt fumbles (the expert recovers): the end record says so
+    _cli("record", "--rig", "sim", "--task", "reorient", "--out", str(tmp_path),
+         "--set", "task.expert_fumble_probability=1", *SMALL)
     # a step limit the expert cannot make: a failure, judged and ended by the check
     _cli("record", "--rig", "sim", "--task", "reorient", "--out", str(tmp_path), "--set", "task.max_steps=5",
          "--set", "sim.seed=1", *SMALL)
@@ -133,6 +138,10 @@ def test_recorded_expert_episodes_are_labelled_by_index_from_their_task_check(tm
             assert stages[0][0] == "reach" and stages[0][1] >= episode.info.start_time_ns
             if not outcome["success"]:
                 assert outcome["steps"] == 5 and episode.duration_s < 1.5  # the check ended the episode
+                assert episode.end_record["expert_fumbled"] == "false"
+            else:
+                assert episode.end_record["expert_fumbled"] == "true"
+                assert int(episode.end_record["expert_attempts"]) >= 2
             outcomes[path.relative_to(tmp_path).as_posix()] = outcome["success"]
     assert sorted(outcomes.values()) == [False, True]
     _cli("index", str(tmp_path))
@@ -145,6 +154,37 @@ def test_recorded_expert_episodes_are_labelled_by_index_from_their_task_check(tm
     _cli("label", str(tmp_path / failed), "--discard")
     _cli("index", str(tmp_path), "--rebuild")
     assert "discard" in next(row for row in _cli("ls", str(tmp_path)).stdout.splitlines() if row.startswith(failed))
+
+
+@pytest.mark.parametrize("name", PAPER_TASKS)
+def test_a_fumbled_first_attempt_is_seen_and_recovered(name):
+    fumbled, _, fumbled_attempts = scripted_rollout(TaskConfig(name=name, expert_fumble_probability=1.0), seed=7)
+    plain, _, plain_attempts = scripted_rollout(TaskConfig(name=name), seed=7)
+    assert fumbled.success and plain.success, (fumbled, plain)
+    assert plain_attempts == 1 and fumbled_attempts >= 2  # the script's check saw the miss and went round again
+    assert fumbled.steps > plain.steps
+
+
+def test_the_fumble_draw_leaves_every_other_choice_of_a_demonstration_alone():
+    """The fumble is drawn from a stream of its own: the stream behind speeds, offsets and postures is where it was
+    before fumbles existed (only the pace drawn at construction), so demonstrations recorded with the default 0 are
+    the paper tables' ones. And reorient fumbles only its turn: until then both demonstrations' targets agree."""
+    targets = []
+    for probability in (0.0, 1.0):
+        task = make_task(TaskConfig(name="reorient", expert_fumble_probability=probability))
+        rig = SimRig(task.rig_config(SimRigConfig(camera_enabled=False), 3))
+        try:
+            expert = task.expert(rig, 3)
+            main_stream = np.random.default_rng([_stable_hash("reorient") + 1, 3])
+            main_stream.uniform(0.8, 1.25)  # the pace, the one draw an expert makes before its script runs
+            assert expert.rng.bit_generator.state == main_stream.bit_generator.state
+            targets.append([np.concatenate(expert.act(t)) for t in np.arange(0.0, 3.0, TICK_S)
+                            if expert.stage_name != "turn"])
+            assert expert.fumble_first_grasp == bool(probability)
+        finally:
+            rig.close()
+    assert len(targets[0]) > 20
+    np.testing.assert_array_equal(np.array(targets[0][:20]), np.array(targets[1][:20]))
 
 
 def test_a_goal_counts_only_once_the_hand_has_let_go():

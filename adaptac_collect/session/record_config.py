@@ -119,7 +119,12 @@ class TaskExpertController(Controller):
         return settled or self.monitor.steps >= self.task.config.max_steps
 
     def end_record(self) -> dict[str, str]:
-        return self.monitor.end_record() if self.monitor is not None else {}
+        """The task check's keys, and the expert's: `expert_attempts` (grasps it made) and `expert_fumbled`
+        ("true" when its first grasp was a deliberate miss: `task.expert_fumble_probability`)."""
+        if self.monitor is None:
+            return {}
+        return {**self.monitor.end_record(), "expert_attempts": str(self.expert.attempts),
+                "expert_fumbled": "true" if self.expert.fumbled else "false"}
 
 
 class TaskCheckedController(Controller):

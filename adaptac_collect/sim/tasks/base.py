@@ -58,6 +58,11 @@ class TaskConfig:
     # pick_cube
     lift_threshold_m: float = 0.03
     lift_hold_s: float = 0.4
+    # scripted experts (open_box, reorient, flip): the chance that a demonstration's first attempt fumbles as a
+    # hurried person's does (open_box, flip: the grasp closes too early, above the object; reorient: the turn stops
+    # well short); the script's own check then sees it and goes round again, so demonstrations show recoveries. Drawn from a stream of its own: every other choice of a demonstration is the
+    # same as with 0 (the default, with which the paper tables' demonstrations were recorded).
+    expert_fumble_probability: float = 0.0
 
     def __post_init__(self):
         if self.workspace_size_m <= 0 or self.max_steps < 1 or self.step_hz <= 0 or self.hold_s < 0:
@@ -67,6 +72,9 @@ class TaskConfig:
             raise TaskError(f"task {self.name!r}: need 0 <= turn_min_deg <= turn_max_deg <= 180")
         if self.table_friction <= 0:
             raise TaskError(f"task {self.name!r}: table_friction must be positive, got {self.table_friction}")
+        if not 0.0 <= self.expert_fumble_probability <= 1.0:
+            raise TaskError(f"task {self.name!r}: expert_fumble_probability must be in [0, 1], got "
+                            f"{self.expert_fumble_probability}")
 
     @property
     def duration_s(self) -> float:
@@ -214,6 +222,9 @@ class TaskMonitor:
 
 # ---- scripted experts ----------------------------------------------------------------------------------------------
 Target = tuple[np.ndarray, np.ndarray]  # (TCP pose (7,), hand joint targets (16,))
+# A fumbled grasp closes this far above where it should: well clear of a 1.5-4 cm tall object's top for the
+# LEAP fingertips' curl, so it is a clean miss, never half a grasp.
+FUMBLE_HEIGHT_M = 0.05
 
 
 @dataclass
@@ -239,6 +250,9 @@ class Expert:
         self.hand_q = np.asarray(sim.config.hand.home_joint_positions, dtype=float)
         self.stage_name = "start"
         self.attempts = 0
+        fumble_rng = np.random.default_rng([_stable_hash(task.name) + 2, seed])
+        self.fumble_first_grasp = bool(fumble_rng.random() < task.config.expert_fumble_probability)
+        self.fumbled = False  # a fumbled grasp was played (the first attempt then misses)
         self._script: Iterator[Segment] = self.script()
         self._segment: Segment | None = None
         self._segment_t0 = 0.0
@@ -272,6 +286,18 @@ class Expert:
         return self.pose.copy(), self.hand_q.copy()
 
     # helpers for scripts
+    def fumbles(self, attempt: int) -> bool:
+        """Whether this attempt is the demonstration's fumble (its first, with `expert_fumble_probability`); the
+        task's expert decides what a fumble is (a grasp closed too early, a turn stopped short)."""
+        if attempt == 0 and self.fumble_first_grasp:
+            self.fumbled = True
+            return True
+        return False
+
+    def grasp_for_attempt(self, grasp: np.ndarray, attempt: int) -> np.ndarray:
+        """The grasp pose an attempt closes at: ``grasp``, or on a fumbled attempt FUMBLE_HEIGHT_M above it."""
+        return grasp + np.r_[0, 0, FUMBLE_HEIGHT_M, 0, 0, 0, 0] if self.fumbles(attempt) else grasp
+
     def seconds(self, nominal_s: float) -> float:
         return nominal_s / self.speed
 

@@ -92,7 +92,7 @@ class _FlipExpert(Expert):
             yaw_q = axis_quat([0, 0, 1], hand_yaw)
             pinch_point = pose[:3] + quat_rotate(yaw_q, [rng.uniform(-0.004, 0.004), side, 0.0])
             pinch_point[2] = spec.half_height + rng.uniform(-0.002, 0.004)
-            grasp = pinch_pose(pinch_point, hand_yaw)
+            grasp = self.grasp_for_attempt(pinch_pose(pinch_point, hand_yaw), attempt)
             above = grasp + np.r_[0, 0, HOVER_M + rng.uniform(-0.01, 0.02), 0, 0, 0, 0]
             yield self.move("reach", above, open_q, 2.0 if attempt == 0 else 1.2)
             yield self.move("descend", grasp, open_q, 1.0)

@@ -88,7 +88,7 @@ class _OpenBoxExpert(Expert):
             self.attempts = attempt + 1
             # the tab sits on the lid's edge: the middle finger closes on its outer face, the thumb on its inner one
             offset = (rng.uniform(-0.003, 0.003), rng.uniform(-0.005, 0.005), rng.uniform(-0.004, 0.004))
-            grasp = pinch_pose(task.tab_centre(sim), hand_yaw, offset)
+            grasp = self.grasp_for_attempt(pinch_pose(task.tab_centre(sim), hand_yaw, offset), attempt)
             above = grasp + np.r_[0, 0, HOVER_M + rng.uniform(-0.01, 0.02), 0, 0, 0, 0]
             yield self.move("reach", above, open_q, 2.0 if attempt == 0 else 1.2)
             yield self.move("descend", grasp, open_q, 1.0)

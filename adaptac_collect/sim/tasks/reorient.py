@@ -34,6 +34,7 @@ DEFAULT_CUP = ObjectSpec("cup", "cylinder", (0.03, 0.045), (0.5, 0.0, 0.045), ma
 MAX_TILT_DEG = 20.0  # a cup leaning more than this has been knocked over
 GOOD_ENOUGH_DEG = 4.0  # the expert stops turning within this
 TURN_RATE_RADPS = 0.5
+FUMBLED_TURN_FRACTION = 0.4  # a fumbled first turn stops at this share of the needed yaw (30-90 deg -> 18-54 deg left)
 MAX_ATTEMPTS = 4
 
 
@@ -96,7 +97,8 @@ class _ReorientExpert(Expert):
             yield self.move("close", grasp, closed_q, 0.8)
             if rng.random() < 0.3:
                 yield self.hold("settle", 0.3)  # a person checks the grip now and then
-            yield self._turn(grasp, closed_q, centre, error)
+            # a fumble stops the turn well short (a person who let go too soon): the next attempt turns the rest
+            yield self._turn(grasp, closed_q, centre, error * (FUMBLED_TURN_FRACTION if self.fumbles(attempt) else 1.0))
             yield self.hold("settle", 0.3)
             yield self.move("release", self.pose, open_q, 0.6)
             yield self.move("lift", self.pose + np.r_[0, 0, HOVER_M, 0, 0, 0, 0], open_q, 0.8)
