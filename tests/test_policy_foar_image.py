@@ -279,3 +279,42 @@ def test_classifier_image_rejects_what_is_not_an_rgb_frame():
         classifier_image(np.zeros((4, 4, 3), np.float32), 32)
     with pytest.raises(ValueError, match="at least 32"):
         ContactGatingConfig(image_size=16)
+
+
+def test_a_tiny_foar_trains_resumes_and_acts_on_a_live_frame(episodes, tmp_path):
+    """The whole path on a real episode: FoAR trained from ImageNet-layout weights, resumed (the checkpoint, not the
+    file, holds the trunk then), loaded for inference and run on a live frame built by the observation builder."""
+    from policy.inference import Policy
+    from policy.training.checkpoint import LAST_NAME
+
+    weights = tmp_path / "resnet18-f37072fd.pth"
+    torch.save(fake_imagenet_state(), weights)
+    overrides = {"model.variant": "foar", "model.image_encoder_weights": str(weights),
+                 "data.episodes": f"[{episodes[0]}]", "data.cache_dir": str(tmp_path / "cache"), "steps": 2,
+                 "batch_size": 2, "checkpoint_every": 2}
+    Trainer(tiny_config(tmp_path / "run", **overrides), quiet=True).run()
+    last = tmp_path / "run" / "checkpoints" / LAST_NAME
+    first = tmp_path / "run" / "checkpoints" / "step_00000002.pt"  # its config still names the weights file
+    weights.unlink()  # resuming and acting need the checkpoint only
+    Trainer(tiny_config(tmp_path / "run", **{**overrides, "steps": 3}), resume=last, quiet=True).run()
+    assert Policy.load(first).model.fusion.image_encoder is not None
+    policy = Policy.load(last)
+    assert policy.data_config.classifier_image_size == 112 and policy.model.fusion.image_encoder is not None
+    with Episode(episodes[0]) as episode:
+        record = episode.calibration["camera/main"]
+        topics = [schema.camera_depth_topic("main"), schema.camera_color_topic("main"), schema.TOPIC_TACTILE,
+                  schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE]
+        sample = episode.aligned(5.0, topics, mode="previous")[10]
+    decision = policy.plan(observation_at(sample, record))
+    assert 0.0 <= decision.info["contact_probability"] <= 1.0
+    assert decision.info["ensemble_buffer"] in ("free", "contact")
+
+
+def test_foar_checkpoints_saved_before_the_rgb_branch_load_as_a_forces_only_classifier():
+    from policy.training.config import policy_config_from_dict
+
+    saved = dataclasses.asdict(FOAR)
+    del saved["contact_gating"]["image_size"], saved["contact_gating"]["image_encoder_weights"]
+    restored = policy_config_from_dict(saved)
+    assert restored.classifier_image_size is None and restored.contact_gating.image_encoder_weights is None
+    assert policy_config_from_dict(dataclasses.asdict(FOAR)) == FOAR
