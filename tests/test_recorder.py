@@ -356,3 +356,31 @@ def test_a_spinning_device_loop_gives_up_realtime_priority(tmp_path):
     if recorder.realtime_loops["granted"] == 0:
         pytest.skip("this process may not use SCHED_FIFO (no CAP_SYS_NICE), so there is no priority to give up")
     assert dropped_back.is_set()
+
+
+def test_the_collector_leaves_the_session_objects_alone_while_recording(tmp_path):
+    """A full collection walks every tracked object with the GIL held (tens of ms with a live view in the process):
+    while recording, what existed at the start is frozen out of the collector's reach, and given back at stop."""
+    import gc
+
+    from adaptac_collect.session.controllers import Command, Controller
+
+    session_objects = [{"k": i} for i in range(20_000)]  # what a session holds (Rerun, torch, ...)
+    frozen_while_recording = []
+
+    class Probe(Controller):
+        def step(self, now_ns):
+            frozen_while_recording.append(gc.get_freeze_count())
+            return Command(np.array([0.5, 0, 0.3, 1, 0, 0, 0.0]), np.full(16, 0.1), "test")
+
+    rig = build_synthetic_rig(SMALL)
+    before = gc.get_freeze_count()
+    devices = RigDevices(hand=rig.devices.hand, arm=rig.devices.arm)
+    Recorder(tmp_path / "gc.mcap", new_episode_info("unit", "t", rig), devices, Probe()).run(0.3)
+    assert frozen_while_recording and min(frozen_while_recording) >= before + len(session_objects)
+    assert gc.get_freeze_count() == 0  # given back (the recorder unfreezes at stop)
+    off = RecorderConfig(freeze_gc_while_recording=False)
+    frozen_while_recording.clear()
+    Recorder(tmp_path / "gc_off.mcap", new_episode_info("unit", "t", rig), devices, Probe(), off).run(0.3)
+    assert frozen_while_recording and max(frozen_while_recording) == 0
+    del session_objects

@@ -12,6 +12,7 @@ kept for `repair`.
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import queue
@@ -115,6 +116,11 @@ class RecorderConfig:
     # A device loop woken by its sample still needs the GIL; Python hands it over only every switch interval (5 ms by
     # default) while the writer runs Python code. A shorter interval bounds that wait, i.e. the stamp skew.
     gil_switch_interval_s: float = 0.0005
+    # A full garbage collection walks every tracked object with the GIL held: with a live view (Rerun, pyarrow) in
+    # the process, ~120k objects, 37-80 ms measured, a stall of every device loop. The objects that exist when the
+    # recording starts are collected once and then frozen out of the collector's reach (gc.freeze) until it stops;
+    # collections during the recording walk only what the recording itself allocates.
+    freeze_gc_while_recording: bool = True
     writer: WriterConfig = field(default_factory=WriterConfig)
 
     def __post_init__(self):
@@ -193,6 +199,7 @@ class Recorder:
         self._apply_counters: dict | None = None
         self.end_record_extra: dict[str, str] = {}  # added to the end record (the session's pacing, the policy's plans)
         self.realtime_loops = {"granted": 0, "denied": 0}  # device loops that got / didn't get SCHED_FIFO
+        self._froze_gc = False  # this recording froze the collector's view of the objects at start
 
     # ---- bookkeeping -------------------------------------------------------------------------------------------
     def _note_priority(self, granted: bool) -> None:
@@ -498,6 +505,10 @@ class Recorder:
 
     # ---- lifecycle ---------------------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.config.freeze_gc_while_recording:
+            gc.collect()
+            gc.freeze()
+            self._froze_gc = True
         if self.config.gil_switch_interval_s > 0:
             sys.setswitchinterval(self.config.gil_switch_interval_s)  # process-wide; see RecorderConfig
         self._started_ns = self._now()
@@ -508,6 +519,9 @@ class Recorder:
                 device.start()
         except BaseException:
             # Nothing was recorded yet: leave no empty episode behind, and release what did start.
+            if self._froze_gc:
+                gc.unfreeze()
+                self._froze_gc = False
             for device in d.all():
                 try:
                     device.close()
@@ -599,6 +613,9 @@ class Recorder:
             self._writer_thread.join()
         for tap in self._taps:
             tap.end_episode()
+        if self._froze_gc:
+            gc.unfreeze()  # what the session set up may be collected again
+            self._froze_gc = False
         if self.error is not None:
             raise RecordingError(
                 f"recording stopped: {self.error}; what was recorded is kept in {self._writer.recording_path} "
