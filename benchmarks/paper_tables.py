@@ -213,6 +213,8 @@ class Runner:
                      *self.mode.train_overrides]
         if self.args.train_steps:
             overrides += [f"steps={self.args.train_steps}", "epochs=null"]
+        if self.args.image_encoder_weights and row.variant == "foar":
+            overrides.append(f"model.image_encoder_weights={Path(self.args.image_encoder_weights).resolve()}")
         config = self.mode.train_config.format(variant=row.variant)
         resume = ["--resume"] if last.is_file() else []
         self.log(f"train {row.variant} on {row.task} (seed {row.seed})")
@@ -373,6 +375,9 @@ def main(argv=None) -> int:
     parser.add_argument("--max-steps", type=int, help="override the task's 300-step limit (smoke runs)")
     parser.add_argument("--nproc", type=int, default=1, help="gpu: processes per node under torchrun")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
+    parser.add_argument("--image-encoder-weights", metavar="resnet18-f37072fd.pth",
+                        help="FoAR's RGB branch starts from these ImageNet ResNet18 weights (torchvision's "
+                             "IMAGENET1K_V1 file); without it FoAR's rows train it from random weights (warned)")
     parser.add_argument("--dry-run", action="store_true", help="print the plan; run nothing")
     parser.add_argument("--reverse", action="store_true",
                         help="take the rows from the end of the plan (a second run on the same --work, one per core)")
