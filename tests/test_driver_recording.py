@@ -100,6 +100,12 @@ def final_stats(episode: Episode) -> dict:
     return {s.topic: s for s in stats[-1].streams}
 
 
+# The cameras play in real time and the recorder's encoder runs niced: on a loaded machine a frame queue of the
+# default size fills and the recorder drops frames, by design (a device loop never blocks). Room for every frame of
+# the playback keeps "the recorder loses none it received" exact however slow the machine is.
+ROOMY_FRAME_QUEUE = RecorderConfig(frame_queue_capacity=CAMERA_FRAMES + 1)
+
+
 def messages(episode: Episode, topic: str) -> list:
     return list(episode.messages(topic))
 
@@ -154,7 +160,8 @@ def test_realsense_playback_recorded_frame_for_frame(camera_recording, tmp_path)
     )
     camera.start()  # the calibration record needs the intrinsics before recording (start() is idempotent)
     try:  # the end of the file is what ends the episode
-        path = record(tmp_path / "realsense.mcap", RigDevices(cameras={CAMERA_NAME: camera}), UNTIL_THE_DEVICE_ENDS)
+        path = record(tmp_path / "realsense.mcap", RigDevices(cameras={CAMERA_NAME: camera}), UNTIL_THE_DEVICE_ENDS,
+                      config=ROOMY_FRAME_QUEUE)
     finally:
         camera.close()
     color_topic, depth_topic = schema.camera_color_topic(CAMERA_NAME), schema.camera_depth_topic(CAMERA_NAME)
@@ -511,11 +518,7 @@ def test_full_real_rig_from_rig_yaml(camera_recording, robot_world, tmp_path):
         devices.tactile.start()
         board.start(Gen1StreamPlan(cycles=int(TACTILE_RATE_HZ * RECORD_S * 2), truncate_probability=0.0,
                                    unplug_after=False, truncate_final_frame=False))
-        # The camera plays in real time, and the recorder's encoder runs niced: on a loaded machine a frame queue of
-        # the default size fills and the recorder drops frames, by design (a device loop never blocks). Room for every
-        # frame of the playback keeps "the recorder loses none it received" exact however slow the machine is.
-        roomy = RecorderConfig(frame_queue_capacity=CAMERA_FRAMES + 1)
-        path = record(tmp_path / "rig.mcap", devices, RECORD_S, controller, rig=rig, config=roomy)
+        path = record(tmp_path / "rig.mcap", devices, RECORD_S, controller, rig=rig, config=ROOMY_FRAME_QUEUE)
     finally:
         if rig is not None:
             rig.close()
