@@ -16,7 +16,8 @@ every stream has ended. The sources' own CPU time (thread time outside their wai
 Goals (issue 2): 0 drops, <= 1 core of CPU for the recorder process (process CPU time / wall time over the run),
 worst stamp skew <= 5 ms (as `adaptac_collect.contract.summary.summarize` computes it from the episode); MB per
 minute reported. Anchor for the skew: the machine's own wake-up lateness, probed before the run by one thread at the
-device loops' priority that only sleeps (``machine_wakeup_floor``); the recorder cannot be steadier than that. Also the simulated rig's real-time factor (physics + 30 Hz camera) and its physics-only rate.
+device loops' priority that only sleeps (``machine_wakeup_floor``); the recorder cannot be steadier than that.
+Also the simulated rig's real-time factor (physics + 30 Hz camera) and its physics-only rate.
 """
 
 from __future__ import annotations

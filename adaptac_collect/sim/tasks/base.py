@@ -60,8 +60,9 @@ class TaskConfig:
     lift_hold_s: float = 0.4
     # scripted experts (open_box, reorient, flip): the chance that a demonstration's first attempt fumbles as a
     # hurried person's does (open_box, flip: the grasp closes too early, above the object; reorient: the turn stops
-    # well short); the script's own check then sees it and goes round again, so demonstrations show recoveries. Drawn from a stream of its own: every other choice of a demonstration is the
-    # same as with 0 (the default, with which the paper tables' demonstrations were recorded).
+    # well short); the script's own check then sees it and goes round again, so demonstrations show recoveries.
+    # Drawn from a stream of its own: every other choice of a demonstration is the same as with 0 (the default, with
+    # which the paper tables' demonstrations were recorded).
     expert_fumble_probability: float = 0.0
 
     def __post_init__(self):
