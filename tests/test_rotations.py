@@ -6,7 +6,7 @@ the conventions (wxyz with w >= 0, URDF roll-pitch-yaw, 6-D = first two columns)
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from retarget import rotations
@@ -114,12 +114,20 @@ def test_rotation_vectors_are_axis_times_angle(direction, angle):
     np.testing.assert_allclose(rotations.matrix_to_rotvec(matrix), rotvec, atol=1e-7)
 
 
+HALF_TURN_DOT = 1e-9  # |q0 . q1| below this: the rotations are a half turn apart, and both arcs are equally short
+
+
 @settings(max_examples=200, deadline=None)
 @given(quaternions(), quaternions(), st.floats(0.0, 1.0))
+@example(np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.0, -1.0]), 0.5)  # found by CI: a half turn about z
 def test_slerp_and_angle_follow_the_shorter_arc(q0, q1, t):
     got = rotations.slerp_wxyz(q0, q1, t)
-    expected = reference_slerp(q0, q1, t)
-    assert_same_quaternion(got, expected, 1e-7)
+    if abs(float(q0 @ q1)) < HALF_TURN_DOT:
+        # no shorter arc exists: the path either way round is right, and nothing else is
+        either = [reference_slerp(q0, q1, t), reference_slerp(q0, -q1, t)]
+        assert min(min(np.abs(got - e).max(), np.abs(got + e).max()) for e in either) < 1e-7, (got, either)
+    else:
+        assert_same_quaternion(got, reference_slerp(q0, q1, t), 1e-7)
     expected_angle = 2.0 * np.arccos(min(1.0, abs(float(q0 @ q1))))
     assert abs(rotations.quaternion_angle(q0, q1) - expected_angle) < 1e-6
 
