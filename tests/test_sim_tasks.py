@@ -203,3 +203,28 @@ def test_a_goal_counts_only_once_the_hand_has_let_go():
         assert sum(held_open) * TICK_S > 0.2 and not monitor.succeeded  # open long enough, but in the hand
         drive(rig, expert, monitor, t, lambda: monitor.done)
         assert monitor.succeeded and not rig.hand_touches("box")
+
+
+def test_the_flip_expert_lifts_one_side_while_the_far_edge_stays_on_the_table():
+    """The paper's Flip: lift one side of the sponge and turn it over its other edge, not carry it through the air.
+    Whenever the sponge is tilted 5-45 degrees, its lowest corner is on the table."""
+    from adaptac_collect.sim.tasks.base import quat_rotate
+    from adaptac_collect.sim.tasks.flip import tilt_deg
+
+    task = make_task(TaskConfig(name="flip"))
+    with SimRig(task.rig_config(SimRigConfig(camera_enabled=False), 7)) as rig:
+        rig.use_lockstep()
+        monitor, expert = task.monitor(rig), task.expert(rig, 7)
+        half = np.asarray(rig.config.objects[0].size)
+        corners = half * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+        lifting = []  # lowest corner height (m) while the sponge is part-way up
+
+        def watch_the_hinge():
+            pose = rig.object_pose("sponge")
+            if 5.0 < tilt_deg(pose[3:]) < 45.0:
+                lifting.append(min(float(pose[2] + quat_rotate(pose[3:], c)[2]) for c in corners))
+
+        drive(rig, expert, monitor, 0.0, lambda: monitor.done, on_tick=watch_the_hinge)
+    assert monitor.outcome().success
+    assert len(lifting) >= 3  # seen on its way up
+    assert max(abs(lowest) for lowest in lifting) < 0.004, lifting  # hinged on the table, not carried

@@ -1,15 +1,17 @@
 """Flip (the paper's task iii): stand a dish sponge (a thin, soft-looking box lying flat) upright by 90 degrees,
-under heavy occlusion: from the rig's camera the hand hides about a third of the sponge while its fingers close on it
-and about half while it turns it (32 % and 55 % over 5 seeds, against the same views rendered without the hand:
-benchmarks/sim_experts.py; an over-the-shoulder camera hid less, 24 % and 34 %, and was dropped before any policy
-was trained).
+under heavy occlusion: from the rig's camera the expert's hand hides 41 % of the sponge at contact and 71 % while it
+turns it (5 seeds, against the same views rendered without the hand: benchmarks/sim_experts.py; an over-the-shoulder
+camera hid less, 28 % and 43 %, and was dropped before any policy was trained).
 Success: the sponge's thin axis within 90 +- upright_tolerance_deg (15) of the vertical (it stands on a long edge),
 with the hand off it for hold_s.
 
 Scene: one sponge at a uniform position in the workspace, yaw U(-90, 90) deg.
-Expert: pinch the sponge by its two short ends off-centre (towards the index side, so that once turned most of it
-hangs below the fingers), lift it, roll the hand 90 degrees about the fingers' direction, set it down on its long
-edge, let go and back off; if it fell flat again, do it again."""
+Expert, as the paper's operator does it: reach the sponge, pinch it near one long edge (thumb against the middle
+and ring fingers, at its short ends), lift that side while the far long edge stays on the table (the sponge hinges
+on it), keep turning it about that edge past its balance point (atan(width / thickness), 67 deg for the default
+sponge) while the fingers let go, so it tips onto its long side; open, raise and back off. If it fell back flat (or
+over), do it again from where it lies. The pinch fingers are the middle and ring, not the index as in the paper:
+with the LEAP hand's pinch the index finger lies beyond the lifted edge and never touches the sponge."""
 
 from __future__ import annotations
 
@@ -34,9 +36,11 @@ from adaptac_collect.sim.tasks.grasps import HOVER_M, hand_postures, pinch_pose
 
 DEFAULT_SPONGE = ObjectSpec("sponge", "box", (0.05, 0.035, 0.015), (0.5, 0.0, 0.015), mass=0.03,
                             rgba=(0.95, 0.8, 0.15, 1.0), friction=1.2)
-PINCH_SIDE_OFFSET_M = 0.02  # pinch this far towards the index side of the sponge's centre line
-LIFT_M = 0.09
-SET_DOWN_CLEARANCE_M = 0.004
+PINCH_SIDE_OFFSET_M = 0.02  # pinch this far towards the index side of the sponge's centre line (near that edge)
+LIFT_SIDE_DEG = 50.0  # the pinched side is lifted this far (+- LIFT_SIDE_JITTER_DEG), held, below the balance point
+LIFT_SIDE_JITTER_DEG = 5.0
+TIP_OVER_DEG = 95.0  # the hand keeps turning about the far edge to here, past balance, while the fingers open
+RAISE_M = 0.12
 MAX_ATTEMPTS = 3
 
 
@@ -79,6 +83,8 @@ class _FlipExpert(Expert):
         task, sim, rng = self.task, self.sim, self.rng
         spec = next(o for o in sim.config.objects if o.name == task.object_name)
         open_q, closed_q = hand_postures(sim.config.hand_side, rng)
+        # the index side of the hand's yaw frame: +y for a right hand, -y for a left one
+        index_side = 1.0 if sim.config.hand_side == "right" else -1.0
         for attempt in range(MAX_ATTEMPTS):
             pose = sim.object_pose(task.object_name)
             if attempt > 0 and task.goal(sim, np.zeros(4))[0]:
@@ -88,8 +94,8 @@ class _FlipExpert(Expert):
             hand_yaw = wrap_angle(yaw_of(pose[3:]))
             if abs(hand_yaw) > math.pi / 2:
                 hand_yaw = wrap_angle(hand_yaw + math.pi)
-            side = PINCH_SIDE_OFFSET_M + rng.uniform(-0.004, 0.004)
             yaw_q = axis_quat([0, 0, 1], hand_yaw)
+            side = index_side * (PINCH_SIDE_OFFSET_M + rng.uniform(-0.004, 0.004))
             pinch_point = pose[:3] + quat_rotate(yaw_q, [rng.uniform(-0.004, 0.004), side, 0.0])
             pinch_point[2] = spec.half_height + rng.uniform(-0.002, 0.004)
             grasp = self.grasp_for_attempt(pinch_pose(pinch_point, hand_yaw), attempt)
@@ -97,24 +103,26 @@ class _FlipExpert(Expert):
             yield self.move("reach", above, open_q, 2.0 if attempt == 0 else 1.2)
             yield self.move("descend", grasp, open_q, 1.0)
             yield self.move("close", grasp, closed_q, 0.8)
-            lifted = grasp + np.r_[0, 0, LIFT_M, 0, 0, 0, 0]
-            yield self.move("lift", lifted, closed_q, 0.9)
-            pivot = pinch_point + [0, 0, LIFT_M]
-            axis = quat_rotate(yaw_q, [1.0, 0.0, 0.0])  # the fingers' direction: the index side turns up
-            yield self._roll(lifted, closed_q, pivot, axis, math.pi / 2)
-            # set it down: the sponge's far half (below the fingers after the roll) just above the table
-            below = 2 * spec.size[1] - (spec.size[1] + side)
-            drop = pivot[2] - (below + SET_DOWN_CLEARANCE_M)
-            placed = self.pose - np.r_[0, 0, drop, 0, 0, 0, 0]
-            yield self.move("set_down", placed, closed_q, 1.0)
-            yield self.move("release", placed, open_q, 0.6)
-            back = placed + np.r_[quat_rotate(yaw_q, [0.0, -0.06, 0.0]), 0, 0, 0, 0]  # palm away from the sponge
-            yield self.move("back_off", back, open_q, 0.8)
-            yield self.move("raise", back + np.r_[0, 0, 0.12, 0, 0, 0, 0], open_q, 0.8)
+            # the hinge: the sponge's far long edge (away from the pinch), on the table
+            hinge = pose[:3] + quat_rotate(yaw_q, [0.0, -index_side * spec.size[1], 0.0])
+            hinge[2] = pose[2] - spec.half_height
+            axis = quat_rotate(yaw_q, [index_side, 0.0, 0.0])  # turning about it lifts the pinched side
+            lifted = math.radians(LIFT_SIDE_DEG + rng.uniform(-LIFT_SIDE_JITTER_DEG, LIFT_SIDE_JITTER_DEG))
+            grasped = self.pose.copy()
+            yield self._turn("lift_side", grasped, hinge, axis, 0.0, lifted, closed_q, closed_q, 1.2)
+            yield self._turn("tip_over", grasped, hinge, axis, lifted, math.radians(TIP_OVER_DEG), closed_q,
+                             open_q, 1.0)
+            yield self.move("release", self.pose, open_q, 0.5)
+            yield self.move("raise", self.pose + np.r_[0, 0, RAISE_M, 0, 0, 0, 0], open_q, 1.0)
         yield self.move("return", self.home, open_q, 2.0)
 
-    def _roll(self, start: np.ndarray, closed_q: np.ndarray, pivot, axis, angle: float) -> Segment:
+    def _turn(self, name: str, start: np.ndarray, hinge, axis, from_rad: float, to_rad: float, q_from: np.ndarray,
+              q_to: np.ndarray, nominal_s: float) -> Segment:
+        """The grasp pose `start` turned about the hinge line from `from_rad` to `to_rad`, the hand blending from
+        `q_from` to `q_to`."""
         def target(s: float):
-            return rotate_pose_about(start, pivot, axis_quat(axis, angle * smooth(s))), closed_q
+            k = smooth(s)
+            turned = rotate_pose_about(start, hinge, axis_quat(axis, from_rad + (to_rad - from_rad) * k))
+            return turned, (1 - k) * q_from + k * q_to
 
-        return Segment("roll", self.seconds(1.6), target)
+        return Segment(name, self.seconds(nominal_s), target)
