@@ -205,9 +205,12 @@ def test_a_goal_counts_only_once_the_hand_has_let_go():
         assert monitor.succeeded and not rig.hand_touches("box")
 
 
-def test_the_flip_expert_lifts_one_side_while_the_far_edge_stays_on_the_table():
-    """The paper's Flip: lift one side of the sponge and turn it over its other edge, not carry it through the air.
-    Whenever the sponge is tilted 5-45 degrees, its lowest corner is on the table."""
+def test_the_flip_expert_lifts_one_side_and_tips_it_over_with_the_index_finger():
+    """The paper's Flip: lift one side of the sponge and flip it with the index finger, not carry it through the air.
+    Whenever the sponge is tilted 5-45 degrees its lowest corner is on the table (it hinges on its far edge); past
+    the balance point (67 degrees) only the index finger touches it, and it does."""
+    import mujoco
+
     from adaptac_collect.sim.tasks.base import quat_rotate
     from adaptac_collect.sim.tasks.flip import tilt_deg
 
@@ -217,14 +220,30 @@ def test_the_flip_expert_lifts_one_side_while_the_far_edge_stays_on_the_table():
         monitor, expert = task.monitor(rig), task.expert(rig, 7)
         half = np.asarray(rig.config.objects[0].size)
         corners = half * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+        sponge = mujoco.mj_name2id(rig.model, mujoco.mjtObj.mjOBJ_BODY, "sponge")
         lifting = []  # lowest corner height (m) while the sponge is part-way up
+        pushing = []  # the hand bodies touching it past balance, on the way up
 
-        def watch_the_hinge():
+        def touching() -> set[str]:
+            bodies = set()
+            for contact in rig.data.contact[:rig.data.ncon]:
+                pair = {int(rig.model.geom_bodyid[contact.geom1]), int(rig.model.geom_bodyid[contact.geom2])}
+                if sponge in pair:
+                    other = (pair - {sponge}).pop() if len(pair) > 1 else sponge
+                    bodies.add(mujoco.mj_id2name(rig.model, mujoco.mjtObj.mjOBJ_BODY, other))
+            return {name for name in bodies if name and name.startswith("hand_")}
+
+        def watch():
             pose = rig.object_pose("sponge")
-            if 5.0 < tilt_deg(pose[3:]) < 45.0:
+            tilt = tilt_deg(pose[3:])
+            if 5.0 < tilt < 45.0:
                 lifting.append(min(float(pose[2] + quat_rotate(pose[3:], c)[2]) for c in corners))
+            if 70.0 < tilt < 88.0 and expert.stage_name == "tip_over":
+                pushing.append(touching())
 
-        drive(rig, expert, monitor, 0.0, lambda: monitor.done, on_tick=watch_the_hinge)
+        drive(rig, expert, monitor, 0.0, lambda: monitor.done, on_tick=watch)
     assert monitor.outcome().success
     assert len(lifting) >= 3  # seen on its way up
     assert max(abs(lowest) for lowest in lifting) < 0.004, lifting  # hinged on the table, not carried
+    assert pushing and all(bodies <= {"hand_fingertip", "hand_dip"} for bodies in pushing), pushing  # the index
+    assert any("hand_fingertip" in bodies for bodies in pushing), pushing
