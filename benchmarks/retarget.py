@@ -8,7 +8,8 @@ low-pass alpha 0.2. Errors are measured on what each would command (filtered out
 - tip-vector error: mean over frames and the 10 DexPilot vectors of || robot vector - 1.6 x human vector ||;
 - DexPilot cost: the DexPilot objective without its regulariser (pinch projections included), mean over frames.
 Goals: online median <= 0.2 x dex-retargeting's with error no worse; batch >= 2000 frames/s; end to end >= 0.9 x
-MediaPipe alone on the same frames in the same run (the anchor, printed), with as many frames tracked, and >= 28 fps.
+MediaPipe alone on the same frames in the same run (the anchor, printed), with as many frames tracked, and >= 28 fps
+(printed with MediaPipe in its own process, the default, and in the teleop process).
 Then the arm target from the video: TCP jitter over a still stretch and time on a workspace limit, without / with the
 wrist filter.
 """
@@ -141,21 +142,25 @@ def bench_mediapipe_alone(video: Path, model: Path, max_frames: int | None, num_
     return frames / elapsed, frames, tracked
 
 
-def bench_end_to_end(video: Path, model: Path, max_frames: int | None):
+def bench_end_to_end(video: Path, model: Path, max_frames: int | None, tracker_process: bool):
     """Teleop's own pipeline, as fast as it goes: the operator source (video decoded ahead on its thread, tracked on
-    another: MediaPipe, handedness check, wrist pose) feeding the retargeter (DexPilot, online, as the controller
-    runs it) frame by frame. -> (fps, frames, tracked, image size)."""
+    another: MediaPipe, in its own process or in this one, handedness check, wrist pose) feeding the retargeter
+    (DexPilot, online, as the controller runs it) frame by frame. The tracker is built before the clock starts
+    (a tracker process has started and loaded the model, as the in-process tracker has).
+    -> (fps, frames, tracked, image size)."""
     from adaptac_collect.devices.base import DeviceDisconnected
     from adaptac_collect.session.operator_source import TrackedOperatorSource
     from adaptac_collect.session.teleop_config import OperatorSourceConfig
-    from retarget.trackers import MediaPipeHandTracker, VideoSource
+    from retarget.config import TrackerProcessConfig
+    from retarget.trackers import VideoSource, make_tracker
 
     retargeter = SeqRetargeter(RetargetConfig())
-    config = TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(model)))
+    config = TrackerConfig(mediapipe=MediaPipeConfig(model_path=str(model),
+                                                     process=TrackerProcessConfig(enabled=tracker_process)))
     source_config = OperatorSourceConfig(buffer_frames=10_000, pace_files=False, max_frames=max_frames)
     video_source = VideoSource(video)
     size = f"{video_source.width}x{video_source.height}"
-    source = TrackedOperatorSource(video_source, MediaPipeHandTracker(config), source_config)
+    source = TrackedOperatorSource(video_source, make_tracker(config), source_config)
     source.camera.close()  # no recording here: the images go nowhere
     frames = tracked = 0
     tic = time.perf_counter()
@@ -288,15 +293,19 @@ def main(argv=None) -> int:
             from adaptac_collect.session.recorder import RecorderConfig
 
             sys.setswitchinterval(RecorderConfig().gil_switch_interval_s)
-            # anchor, ours, anchor again: machine load drifting over the run hits both sides alike
+            # anchor, ours (MediaPipe in its own process, the default; then in this process), anchor again:
+            # machine load drifting over the run hits every side alike
             anchor = [bench_mediapipe_alone(args.video, args.model, args.e2e_frames)]
-            fps, frames, tracked, size = bench_end_to_end(args.video, args.model, args.e2e_frames)
+            fps, frames, tracked, size = bench_end_to_end(args.video, args.model, args.e2e_frames, True)
+            in_process = bench_end_to_end(args.video, args.model, args.e2e_frames, False)
             anchor.append(bench_mediapipe_alone(args.video, args.model, args.e2e_frames))
             anchor_fps = float(np.mean([a[0] for a in anchor]))
             rows = [("MediaPipe HandLandmarker alone (1 hand, VIDEO mode; the anchor)", f"{anchor_fps:.1f}",
                      str(anchor[0][1]), str(anchor[0][2])),
-                    (f"teleop pipeline end to end (decode {size} + track + DexPilot)", f"{fps:.1f}", str(frames),
-                     str(tracked))]
+                    (f"teleop pipeline end to end (decode {size} + track + DexPilot), MediaPipe in its own process",
+                     f"{fps:.1f}", str(frames), str(tracked)),
+                    ("the same, MediaPipe in the teleop process (mediapipe.process.enabled: false)",
+                     f"{in_process[0]:.1f}", str(in_process[1]), str(in_process[2]))]
             if args.two_hands_anchor:
                 two = bench_mediapipe_alone(args.video, args.model, args.e2e_frames, num_hands=2)
                 rows.append(("MediaPipe alone, num_hands=2 (detects every frame)", f"{two[0]:.1f}", str(two[1]),
@@ -307,7 +316,8 @@ def main(argv=None) -> int:
                              str(before[1]), str(before[2])))
             _table(("path", "frames/s", "frames", "tracked"), rows)
             print(f"end to end / MediaPipe alone: {fps / anchor_fps:.2f} (goal >= 0.90, same frames tracked: "
-                  f"{tracked} vs {anchor[0][2]}); {fps:.1f} fps (goal >= 28 fps)"
+                  f"{tracked} vs {anchor[0][2]}); {fps:.1f} fps (goal >= 28 fps); MediaPipe in the teleop process: "
+                  f"{in_process[0] / anchor_fps:.2f}"
                   + (f"; before: {before[0] / anchor_fps:.2f}" if args.before else ""))
     if not args.skip_arm and args.video.is_file() and args.model.is_file():
         rows, still, motion = bench_arm_target(args.video, args.model, args.still_window)

@@ -152,6 +152,29 @@ class RetargetConfig:
 
 
 @dataclass
+class TrackerProcessConfig:
+    """MediaPipe in a process of its own (`MediaPipeConfig.process`): frames go to it through shared memory, the
+    hands it finds come back. No thread of the teleop process can then hold MediaPipe up waiting for the GIL."""
+
+    # None: on wherever os.memfd_create exists (Linux), off elsewhere; false: MediaPipe in the teleop process
+    # (its tracker thread). Figures for both: BENCHMARKS.md, "Teleop tracking rate".
+    enabled: bool | None = None
+    # Frames handed over before the first answer is awaited: with 2 the next frame waits in shared memory while
+    # MediaPipe runs, so it never waits for the teleop process between frames.
+    frames_in_flight: int = 2
+    start_timeout_s: float = 60.0  # starting the process and loading the model (a cold disk, a loaded machine)
+    frame_timeout_s: float = 5.0  # no answer for a frame within this: the process is hung, tracking fails
+    close_timeout_s: float = 5.0  # to exit when asked, before it is killed
+
+    def __post_init__(self):
+        if self.frames_in_flight < 1:
+            raise ValueError(f"mediapipe.process.frames_in_flight must be at least 1, got {self.frames_in_flight}")
+        for name in ("start_timeout_s", "frame_timeout_s", "close_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"mediapipe.process.{name} must be > 0 seconds, got {getattr(self, name)}")
+
+
+@dataclass
 class MediaPipeConfig:
     model_path: str | None = None  # else $ADAPTAC_HAND_LANDMARKER, else ~/.cache/adaptac/hand_landmarker.task
     # One hand: MediaPipe then runs its palm detector only when it has lost the hand (with 2 it detects on every
@@ -172,6 +195,7 @@ class MediaPipeConfig:
     # teleop end to end 0.91-0.96 of MediaPipe alone with it, 0.81-0.86 without (BENCHMARKS.md, "Teleop tracking
     # rate"). Linux only (elsewhere ignored).
     graph_cpu: int | None = -1
+    process: TrackerProcessConfig = field(default_factory=TrackerProcessConfig)
 
 
 @dataclass

@@ -23,10 +23,12 @@ from retarget.mano_frame import OPERATOR2MANO, mano_rotation, to_mano_frame
 from retarget.trackers import (
     HamerHandTracker,
     MediaPipeHandTracker,
+    MediaPipeProcessTracker,
     VideoSource,
     make_tracker,
     resolve_hand_landmarker_model,
 )
+from retarget.trackers.frame_ring import memfd_supported
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 MODEL = SHARED / "models" / "hand_landmarker.task"
@@ -234,8 +236,8 @@ def test_bad_image_is_a_clear_error(frames):
 
 def test_make_tracker_defaults_to_mediapipe():
     need_shared(MODEL)
-    with make_tracker(tracker_config()) as tracker:
-        assert isinstance(tracker, MediaPipeHandTracker)
+    with make_tracker(tracker_config()) as tracker:  # in a process of its own wherever frames can be shared
+        assert isinstance(tracker, MediaPipeProcessTracker if memfd_supported() else MediaPipeHandTracker)
 
 
 # ---------------------------------------------------------------- model path, HaMeR, video source

@@ -3,6 +3,7 @@ images the tracker saw as a recorder camera (`OperatorCamera`); `screen_frame` d
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
 import time
@@ -143,7 +144,7 @@ class TrackedOperatorSource(OperatorHandSource):
         self.ended = threading.Event()  # set when no further frames will come (end of file, close, failure)
         self.end_reason = ""
         self.error: BaseException | None = None
-        self.frames_read = 0  # frames tracked
+        self.frames_read = 0  # frames handed to the tracker
         self.frames_tracked = 0
         self.late_frames = 0
 
@@ -208,12 +209,25 @@ class TrackedOperatorSource(OperatorHandSource):
         is_file = not video.is_camera
         wall0 = clock0 = None
         reason = "closed"
-        if self._prefetch:
-            from retarget.trackers.video import PrefetchedVideo
+        # Frames handed to the tracker and not yet collected, delivered in order. A tracker in its own process takes
+        # the next frame while it tracks one (HandTracker.frames_in_flight), but only a frame that is already there
+        # is handed over ahead: before this thread waits (for a frame, or for a file frame's time) it delivers what
+        # is pending, so a frame's result never waits for the next frame to come.
+        frames_in_flight = max(1, int(getattr(self.tracker, "frames_in_flight", 1)))
+        in_flight: collections.deque = collections.deque()
 
-            video = self.video = PrefetchedVideo(video, self.config.prefetch_frames)
+        def deliver_pending() -> None:
+            while in_flight:
+                self._deliver(*in_flight.popleft())
+
         try:
+            if self._prefetch:  # inside: a failure here must end the source too, not leave its readers waiting
+                from retarget.trackers.video import PrefetchedVideo
+
+                video = self.video = PrefetchedVideo(video, self.config.prefetch_frames)
             while not self._stop.is_set():
+                if in_flight and not getattr(video, "frame_waiting", lambda: False)():
+                    deliver_pending()
                 frame = video.read()
                 if frame is None:
                     ended = getattr(video, "end_reason", "")
@@ -233,21 +247,22 @@ class TrackedOperatorSource(OperatorHandSource):
                         if lag_s > period_s:
                             self.late_frames += 1
                             continue
-                        if lag_s < 0 and self._stop.wait(-lag_s):
-                            break
+                        if lag_s < 0:
+                            deliver_pending()
+                            if self._stop.wait(max(0.0, wall0 + frame.timestamp_ns / NS_PER_S - time.monotonic())):
+                                break
                     stamp_ns = clock0 + frame.timestamp_ns
                 else:
                     stamp_ns = frame.timestamp_ns  # capture time on the process clock
                 received_ns = getattr(frame, "host_time_ns", None) or clock.now_ns()
                 depth = getattr(frame, "depth", None)
-                hand = self.tracker.track_deferred(frame.rgb, stamp_ns, depth=depth, intrinsics=self._intrinsics)
+                self.tracker.submit(frame.rgb, stamp_ns, depth=depth, intrinsics=self._intrinsics)
                 self.frames_read += 1
-                self.frames_tracked += int(hand.tracked)
-                camera = self._feed
-                if camera is not None:
-                    camera._buffer.put(RGBDFrame(color=frame.rgb, depth=depth, host_time_ns=received_ns,
-                                                 device_time_ns=stamp_ns, frame_index=frame.index))
-                self._frames.put((hand, frame.rgb))
+                in_flight.append((frame, depth, received_ns, stamp_ns))
+                if len(in_flight) >= frames_in_flight:
+                    self._deliver(*in_flight.popleft())
+            if not self._stop.is_set():  # the video ended: the frames still with the tracker are tracked too
+                deliver_pending()
         except Exception as exc:  # noqa: BLE001 - surfaced to readers and to `error`
             self.error = exc
             reason = f"the operator tracker failed on video {video.source}: {exc!r}"
@@ -260,6 +275,17 @@ class TrackedOperatorSource(OperatorHandSource):
             self.ended.set()
             if self._on_end is not None:
                 self._on_end()
+
+    def _deliver(self, frame, depth, received_ns: int, stamp_ns: int) -> None:
+        """The tracker's next result (it is `frame`'s: results come in submission order) to the readers, and the
+        image to the open episode's camera."""
+        hand = self.tracker.collect()
+        self.frames_tracked += int(hand.tracked)
+        camera = self._feed
+        if camera is not None:
+            camera._buffer.put(RGBDFrame(color=frame.rgb, depth=depth, host_time_ns=received_ns,
+                                         device_time_ns=stamp_ns, frame_index=frame.index))
+        self._frames.put((hand, frame.rgb))
 
     def close(self) -> None:
         with self._lock:

@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from retarget.trackers.base import HandTracker, default_intrinsics, estimate_wrist_pose
     from retarget.trackers.hamer_tracker import HAMER_INSTALL_HINT, HamerHandTracker
     from retarget.trackers.mediapipe_tracker import HandDetection, MediaPipeHandTracker, resolve_hand_landmarker_model
+    from retarget.trackers.process_tracker import MediaPipeProcessTracker, TrackerProcessError
     from retarget.trackers.video import PrefetchedVideo, VideoFrame, VideoSource
 
 _LAZY = {
@@ -28,6 +29,8 @@ _LAZY = {
     "HandDetection": "retarget.trackers.mediapipe_tracker",
     "MediaPipeHandTracker": "retarget.trackers.mediapipe_tracker",
     "resolve_hand_landmarker_model": "retarget.trackers.mediapipe_tracker",
+    "MediaPipeProcessTracker": "retarget.trackers.process_tracker",
+    "TrackerProcessError": "retarget.trackers.process_tracker",
     "PrefetchedVideo": "retarget.trackers.video",
     "VideoFrame": "retarget.trackers.video",
     "VideoSource": "retarget.trackers.video",
@@ -44,15 +47,19 @@ def __getattr__(name: str):
 
 
 def make_tracker(config: TrackerConfig | None = None, clock_ns: ClockNs | None = None) -> HandTracker:
-    """The tracker the config names (`backend`: "mediapipe" | "hamer"); `clock_ns` stamps `host_time_ns`
-    (default `time.time_ns`; recording passes `adaptac_collect.clock.now_ns`)."""
+    """The tracker the config names (`backend`: "mediapipe" | "hamer"; MediaPipe in a process of its own unless
+    `mediapipe.process.enabled` says otherwise); `clock_ns` stamps `host_time_ns` (default `time.time_ns`; recording
+    passes `adaptac_collect.clock.now_ns`)."""
     from retarget.config import TrackerConfig
     from retarget.trackers.hamer_tracker import HamerHandTracker
     from retarget.trackers.mediapipe_tracker import MediaPipeHandTracker
+    from retarget.trackers.process_tracker import MediaPipeProcessTracker, tracker_process_enabled
 
     config = config or TrackerConfig()
     if config.backend == "hamer":
         return HamerHandTracker(config, clock_ns=clock_ns)
+    if tracker_process_enabled(config.mediapipe.process):
+        return MediaPipeProcessTracker(config, clock_ns=clock_ns)
     return MediaPipeHandTracker(config, clock_ns=clock_ns)
 
 
@@ -64,8 +71,10 @@ __all__ = [
     "HandDetection",
     "HandTracker",
     "MediaPipeHandTracker",
+    "MediaPipeProcessTracker",
     "OperatorHandFrame",
     "PrefetchedVideo",
+    "TrackerProcessError",
     "VideoFrame",
     "VideoSource",
     "default_intrinsics",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import collections
 import math
 import time
 from collections.abc import Callable
@@ -205,6 +206,32 @@ class HandTracker(abc.ABC):
         """`track`, with what need not run on the tracking thread left to `result()` (a pipelined source runs the
         detector back to back and leaves the rest to its consumer). Backends without such a split track it all now."""
         return DeferredHandFrame.done(self.track(image_rgb, timestamp_ns, depth, intrinsics))
+
+    # How many frames `submit` takes before `collect` must be called: a tracker that runs elsewhere (another
+    # process) tracks one frame while the next waits, so its consumer never leaves it idle between frames.
+    frames_in_flight: int = 1
+
+    def submit(
+        self,
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> None:
+        """Hand a frame over for tracking; `collect` returns the frames' results in the order they were submitted.
+        At most `frames_in_flight` frames may wait uncollected. Here the frame is tracked at `collect`."""
+        pending = self.__dict__.setdefault("_submitted", collections.deque())
+        if len(pending) >= self.frames_in_flight:
+            raise RuntimeError(f"{type(self).__name__}.submit: {len(pending)} frames already wait (frames_in_flight="
+                               f"{self.frames_in_flight}); collect one first")
+        pending.append((image_rgb, timestamp_ns, depth, intrinsics))
+
+    def collect(self) -> DeferredHandFrame:
+        """The oldest submitted frame's `track_deferred` result."""
+        pending = self.__dict__.get("_submitted")
+        if not pending:
+            raise RuntimeError(f"{type(self).__name__}.collect: no frame was submitted")
+        return self.track_deferred(*pending.popleft())
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the model."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import os
 from dataclasses import dataclass
@@ -76,7 +77,72 @@ def threads_created_on_cpu(cpu: int | None):
         os.sched_setaffinity(0, allowed)
 
 
-class MediaPipeHandTracker(HandTracker):
+class LandmarkHandTracker(HandTracker):
+    """What a tracker does with MediaPipe's detections, wherever MediaPipe runs (this process or its own): picks the
+    configured side and builds the hand frame. Subclasses provide `detect`, `config`, `side` and `clock_ns`."""
+
+    config: TrackerConfig
+
+    @abc.abstractmethod
+    def detect(self, image_rgb: np.ndarray, timestamp_ns: int) -> list[HandDetection]:
+        """The hands MediaPipe finds in the frame."""
+
+    def select(self, detections: list[HandDetection]) -> tuple[HandDetection | None, HandDetection | None]:
+        """(best detection of the requested side or None, best detection of the other side or None)."""
+        mine = [d for d in detections if d.handedness == self.side]
+        other = [d for d in detections if d.handedness != self.side]
+        best = max(mine, key=lambda d: d.score) if mine else None
+        best_other = max(other, key=lambda d: d.score) if other else None
+        return best, best_other
+
+    def track(
+        self,
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> OperatorHandFrame:
+        return self.track_deferred(image_rgb, timestamp_ns, depth, intrinsics).result()
+
+    def track_deferred(
+        self,
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> DeferredHandFrame:
+        """MediaPipe and the handedness choice now; the MANO frame and the wrist pose (PnP, depth) in `result()`."""
+        image_rgb = check_image(image_rgb)
+        return self.deferred_frame(self.detect(image_rgb, timestamp_ns), image_rgb, timestamp_ns, depth, intrinsics)
+
+    def deferred_frame(
+        self,
+        detections: list[HandDetection],
+        image_rgb: np.ndarray,
+        timestamp_ns: int,
+        depth: np.ndarray | None = None,
+        intrinsics: CameraIntrinsics | None = None,
+    ) -> DeferredHandFrame:
+        """The handedness choice among the frame's detections now; the MANO frame and the wrist pose in `result()`."""
+        best, other = self.select(detections)
+        keep = image_rgb if self.config.keep_image else None
+        if best is None:
+            if other is not None:  # only the wrong hand is visible: untracked, marked with the side seen
+                return DeferredHandFrame.done(nan_frame(timestamp_ns, other.handedness, other.score, keep,
+                                                        self.clock_ns))
+            return DeferredHandFrame.done(nan_frame(timestamp_ns, image=keep, clock_ns=self.clock_ns))
+        host_ns = int(self.clock_ns())  # when the detector answered, whichever thread finishes the frame
+
+        def finish() -> OperatorHandFrame:
+            return tracked_frame(
+                best.world_landmarks, best.keypoints_2d, best.handedness, best.score, timestamp_ns, image_rgb,
+                self.config, depth, intrinsics, lambda: host_ns,
+            )  # fmt: skip
+
+        return DeferredHandFrame(True, finish)
+
+
+class MediaPipeHandTracker(LandmarkHandTracker):
     """`clock_ns` stamps each frame's `host_time_ns` (recording passes the process clock)."""
 
     def __init__(self, config: TrackerConfig | None = None, clock_ns: ClockNs | None = None):
@@ -169,49 +235,6 @@ class MediaPipeHandTracker(HandTracker):
                 label = "left" if label == "right" else "right"
             detections.append(HandDetection(px, xyz, label, float(handedness[0].score)))
         return detections
-
-    def select(self, detections: list[HandDetection]) -> tuple[HandDetection | None, HandDetection | None]:
-        """(best detection of the requested side or None, best detection of the other side or None)."""
-        mine = [d for d in detections if d.handedness == self.side]
-        other = [d for d in detections if d.handedness != self.side]
-        best = max(mine, key=lambda d: d.score) if mine else None
-        best_other = max(other, key=lambda d: d.score) if other else None
-        return best, best_other
-
-    def track(
-        self,
-        image_rgb: np.ndarray,
-        timestamp_ns: int,
-        depth: np.ndarray | None = None,
-        intrinsics: CameraIntrinsics | None = None,
-    ) -> OperatorHandFrame:
-        return self.track_deferred(image_rgb, timestamp_ns, depth, intrinsics).result()
-
-    def track_deferred(
-        self,
-        image_rgb: np.ndarray,
-        timestamp_ns: int,
-        depth: np.ndarray | None = None,
-        intrinsics: CameraIntrinsics | None = None,
-    ) -> DeferredHandFrame:
-        """MediaPipe and the handedness choice now; the MANO frame and the wrist pose (PnP, depth) in `result()`."""
-        image_rgb = check_image(image_rgb)
-        best, other = self.select(self.detect(image_rgb, timestamp_ns))
-        keep = image_rgb if self.config.keep_image else None
-        if best is None:
-            if other is not None:  # only the wrong hand is visible: untracked, marked with the side seen
-                return DeferredHandFrame.done(nan_frame(timestamp_ns, other.handedness, other.score, keep,
-                                                        self.clock_ns))
-            return DeferredHandFrame.done(nan_frame(timestamp_ns, image=keep, clock_ns=self.clock_ns))
-        host_ns = int(self.clock_ns())  # when the detector answered, whichever thread finishes the frame
-
-        def finish() -> OperatorHandFrame:
-            return tracked_frame(
-                best.world_landmarks, best.keypoints_2d, best.handedness, best.score, timestamp_ns, image_rgb,
-                self.config, depth, intrinsics, lambda: host_ns,
-            )  # fmt: skip
-
-        return DeferredHandFrame(True, finish)
 
     def close(self) -> None:
         for name in ("_landmarker", "_fallback"):

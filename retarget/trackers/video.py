@@ -137,6 +137,10 @@ class PrefetchedVideo:
                 raise self._error
         return frame
 
+    def frame_waiting(self) -> bool:
+        """`read()` would return at once (a decoded frame, the end or an error is waiting)."""
+        return self._ended or not self._queue.empty()
+
     def __iter__(self):
         while (frame := self.read()) is not None:
             yield frame
