@@ -5,6 +5,8 @@ every row's policy trained on them, evaluated closed loop on placements no demon
     python benchmarks/paper_tables.py --tables main ffpg --seeds 0 1 2 # rows averaged over three training seeds
     python benchmarks/paper_tables.py --mode gpu --nproc 8             # full-size configs, training under torchrun
     python benchmarks/paper_tables.py --dry-run                        # the plan: what would run, what is done
+    python benchmarks/paper_tables.py --mode gpu --device cpu --nproc 2 --tables main --tasks flip --demos 2 \
+        --trials 1 --train-steps 2 --max-steps 10 --work /tmp/gpu_smoke # the GPU command's whole path, on CPUs
     python benchmarks/paper_tables.py --threads 1 & python benchmarks/paper_tables.py --threads 1 --reverse
                                                                        # one run per core on the same --work
 
@@ -97,6 +99,14 @@ class Row:
     def key(self) -> str:
         unseen = f"__unseen{self.unseen}" if self.unseen is not None else ""
         return f"{self.variant}__{self.task}__seed{self.seed}{unseen}"
+
+
+def with_device(mode: ModeConfig, device: str | None) -> ModeConfig:
+    """`mode` with training (its `device=` override) and evaluation on `device` (None: as the mode says)."""
+    if device is None:
+        return mode
+    overrides = tuple(o for o in mode.train_overrides if not o.startswith("device=")) + (f"device={device}",)
+    return dataclasses.replace(mode, device=device, train_overrides=overrides)
 
 
 def plan(tables, seeds, tasks) -> list[Row]:
@@ -211,8 +221,10 @@ class Runner:
         overrides = [f"model.variant={row.variant}", f"data.dataset_root={dataset}",
                      f"data.cache_dir={self.work / 'cache' / row.task}", f"seed={row.seed}", f"output_dir={out}",
                      *self.mode.train_overrides]
-        if self.args.train_steps:
-            overrides += [f"steps={self.args.train_steps}", "epochs=null"]
+        if self.args.train_steps:  # a smoke run: the tactile pretraining (model.tactile_pretrained: auto) too
+            overrides += [f"steps={self.args.train_steps}", "epochs=null",
+                          f"tactile_pretraining.steps={self.args.train_steps}",
+                          f"tactile_pretraining.eval_every={self.args.train_steps}"]
         if self.args.image_encoder_weights and row.variant == "foar":
             overrides.append(f"model.image_encoder_weights={Path(self.args.image_encoder_weights).resolve()}")
         config = self.mode.train_config.format(variant=row.variant)
@@ -375,6 +387,9 @@ def main(argv=None) -> int:
     parser.add_argument("--max-steps", type=int, help="override the task's 300-step limit (smoke runs)")
     parser.add_argument("--nproc", type=int, default=1, help="gpu: processes per node under torchrun")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
+    parser.add_argument("--device", choices=("cpu", "cuda"),
+                        help="where training and evaluation run (default: the mode's, cpu / cuda); `--mode gpu "
+                             "--device cpu` runs the full-size path (torchrun with gloo) on a machine without a GPU")
     parser.add_argument("--image-encoder-weights", metavar="resnet18-f37072fd.pth",
                         help="FoAR's RGB branch starts from these ImageNet ResNet18 weights (torchvision's "
                              "IMAGENET1K_V1 file); without it FoAR's rows train it from random weights (warned)")
@@ -382,7 +397,7 @@ def main(argv=None) -> int:
     parser.add_argument("--reverse", action="store_true",
                         help="take the rows from the end of the plan (a second run on the same --work, one per core)")
     args = parser.parse_args(argv)
-    runner = Runner(args, MODES[args.mode])
+    runner = Runner(args, with_device(MODES[args.mode], args.device))
     rows = plan(args.tables, args.seeds, args.tasks)
     started = time.perf_counter()
     runner.log(f"{len(rows)} rows ({args.mode}); work folder {runner.work}")

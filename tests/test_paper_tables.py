@@ -26,6 +26,24 @@ def test_the_plan_covers_every_table_and_runs_shared_cells_once():
     assert sum(r.unseen is not None for r in rows) == 2 * 15
 
 
+def test_the_gpu_command_runs_on_cpus_with_device_cpu(tmp_path, capsys):
+    """`--mode gpu --device cpu`: the full-size path (torchrun) with training and evaluation on the CPU, so it can be
+    smoke-run on a machine without a GPU; without --device the GPU mode trains and evaluates on cuda."""
+    assert "device=cuda" in paper_tables.MODES["gpu"].train_overrides and paper_tables.MODES["gpu"].device == "cuda"
+    on_cpu = paper_tables.with_device(paper_tables.MODES["gpu"], "cpu")
+    assert on_cpu.device == "cpu" and "device=cpu" in on_cpu.train_overrides
+    assert not any(o == "device=cuda" for o in on_cpu.train_overrides)
+    assert paper_tables.with_device(paper_tables.MODES["cpu"], None) == paper_tables.MODES["cpu"]
+    paper_tables.main(["--mode", "gpu", "--device", "cpu", "--nproc", "2", "--tables", "main", "--tasks", "flip",
+                       "--train-steps", "2", "--work", str(tmp_path), "--dry-run"])
+    printed = capsys.readouterr().out
+    train = [line for line in printed.splitlines() if "-m policy.train" in line]
+    assert len(train) == 4 and all("--nproc_per_node=2" in line and "device=cpu" in line for line in train)
+    assert all("tactile_pretraining.steps=2" in line for line in train)  # a smoke run does not pretrain for long
+    evals = [line for line in printed.splitlines() if " eval --task flip" in line]
+    assert len(evals) == 4 and all("--device cpu" in line for line in evals)
+
+
 def _result(variant, task, seed, successes, trials=10, ael=200.0, unseen=None):
     return {"row": {"table": "x", "variant": variant, "task": task, "seed": seed, "unseen": unseen},
             "successes": successes, "trials": trials, "ael": ael}
