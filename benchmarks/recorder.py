@@ -490,7 +490,7 @@ def main(argv: list[str] | None = None) -> dict:
                              "duration, at most 20; 0 = skip)")
     parser.add_argument("--live-view", action="store_true",
                         help="with the live view on (viewer.live.LiveView, as `record --view`), its stream saved to a "
-                             "temporary .rrd: all of the view's work in the recorder's process, no viewer window")
+                             "temporary .rrd by the view's own process: no viewer window")
     args = parser.parse_args(argv)
     if not (args.duration > 0 and math.isfinite(args.duration)):
         parser.error("--duration must be a positive number of seconds")
@@ -513,12 +513,13 @@ def main(argv: list[str] | None = None) -> dict:
         results = bench_recorder(config, Path(tmp), recorder_config, taps=[view] if view else None)
         if view is not None:
             view.close()
-            view_cores = view.thread_cpu_s / results["wall_s"] if results["wall_s"] > 0 else 0.0
+            view_cores = view.cpu_s / results["wall_s"] if results["wall_s"] > 0 else 0.0
             results["live_view"] = {"shown": view.shown, "dropped": view.dropped, "thinned": view.thinned,
-                                    "thread_cores": view_cores, "error": repr(view.error) if view.error else ""}
+                                    "process_cores": view_cores, "error": repr(view.error) if view.error else ""}
             print(f"live view on: {view.shown} messages shown, {view.dropped} dropped by the view (its own copies), "
-                  f"{view.thinned} camera images thinned; its thread {view_cores:.3f} cores (in the recorder "
-                  "process's figure below, with Rerun's own threads)", flush=True)
+                  f"{view.thinned} camera images thinned; the view's own process {view_cores:.3f} cores over the "
+                  "recording (Rerun's threads included; not in the recorder process's figure below, which has the "
+                  "view's feeder thread)", flush=True)
     results["background_niceness"] = args.background_niceness
     results["depth_encoding"] = args.depth_encoding
     results["machine"] = machine

@@ -6,8 +6,8 @@ copies, never the recording's messages."""
 from __future__ import annotations
 
 import collections
+import os
 import sys
-import threading
 import time
 
 import pytest
@@ -88,7 +88,7 @@ def test_the_live_view_shows_what_view_shows(tmp_path):
 
 
 class StalledView(LiveView):
-    """A view whose thread is stuck (a viewer that does not take data): its queue fills up."""
+    """A view whose feeder is stuck (a viewer that does not take data): its queue fills up."""
 
     def _run(self) -> None:
         while not self._closing:
@@ -97,6 +97,7 @@ class StalledView(LiveView):
     def close(self) -> None:
         self._closing = True
         self._thread.join()
+        self.process.kill()
 
 
 def test_a_view_that_cannot_keep_up_drops_its_own_copies_only(tmp_path):
@@ -112,27 +113,27 @@ def test_a_view_that_cannot_keep_up_drops_its_own_copies_only(tmp_path):
     assert view.dropped > 0 and view.shown == 0
 
 
-class _ImportWatch:
-    """A meta-path finder that notes every module a given thread imports (and finds nothing itself)."""
-
-    def __init__(self, thread_name: str):
-        self.thread_name, self.imported = thread_name, []
-
-    def find_spec(self, name, path=None, target=None):
-        if threading.current_thread().name == self.thread_name:
-            self.imported.append(name)
-        return None
+# Threads Rerun names and starts for a recording stream and its sink (the batcher, the stream's own, the file sink).
+RERUN_THREADS = ("ChunkBatcher::c", "RecordingStream", "file_writer")
 
 
-def test_the_view_thread_imports_nothing_while_recording(tmp_path):
-    """An import (or a library's first-use set-up) on the view thread holds the GIL in long C calls and stalls the
-    recorder's device loops: 40-90 ms at the first flush before it was moved before recording (BENCHMARKS.md)."""
-    watch = _ImportWatch("live-view")
-    sys.meta_path.insert(0, watch)
-    try:
-        view = LiveView(f"save:{tmp_path / 'rrd'}", announce=lambda _line: None)
-        record_with_view(tmp_path, view)
-    finally:
-        sys.meta_path.remove(watch)
+def rerun_threads() -> int:
+    """How many of Rerun's recording threads this (the test's, the recorder's) process runs now."""
+    tasks = os.listdir("/proc/self/task")
+    return sum(open(f"/proc/self/task/{tid}/comm").read().strip() in RERUN_THREADS for tid in tasks
+               if os.path.exists(f"/proc/self/task/{tid}/comm"))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process's threads from /proc")
+def test_the_recorders_process_runs_none_of_the_views_rerun_work(tmp_path):
+    """Every Python thread of the recorder's process shares its GIL with the device loops, which stamp samples only
+    once they hold it. The view in that process held the GIL for most of each flush, Rerun's threads took it too, and
+    whenever a holder lost its core the device loops waited: stalls of 11-34 ms (BENCHMARKS.md). The view's Rerun
+    recording runs in its own process: none of Rerun's recording threads start in this one."""
+    before = rerun_threads()
+    view = LiveView(f"save:{tmp_path / 'rrd'}", announce=lambda _line: None)
+    assert view.process.pid != os.getpid()
+    path = record_with_view(tmp_path, view)  # closes the view
     assert view.error is None and view.shown > 0
-    assert watch.imported == []
+    assert (tmp_path / "rrd" / f"{path.stem}.rrd").stat().st_size > 0  # the view's process did record the episode
+    assert rerun_threads() == before

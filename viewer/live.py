@@ -5,15 +5,25 @@ shown in Rerun while it records, with the same entities and blueprint as `adapta
 session reaches them without `adaptac_collect` importing the viewer.
 
 The live view is a recorder tap: the recorder offers it every message it has written, and `offer` only appends to a
-bounded queue (a full queue drops the view's copy, counted; the recording loses nothing). A thread of its own, at
-background priority, turns what queued up into Rerun column batches every `flush_interval_s`, with the viewer's own
-logging functions (`viewer.topic_logs`, `viewer.scene_log`) and the plan/blueprint of `view`. Camera colour is
-thinned to `camera_rate_hz` and the 100 Hz streams to `stream_rate_hz` when offered, before they cost anything.
+bounded queue (a full queue drops the view's copy, counted; the recording loses nothing). Camera colour is thinned to
+`camera_rate_hz` and the 100 Hz streams to `stream_rate_hz` when offered, before they cost anything. A feeder thread
+passes what queued up, serialized, through a pipe to the view's own process, which turns it into Rerun column batches
+every `flush_interval_s` with the viewer's own logging functions (`viewer.topic_logs`, `viewer.scene_log`) and the
+plan/blueprint of `view`.
+
+Why a process of its own: every Python thread of the recorder's process shares one GIL, and the recorder's device
+loops (SCHED_FIFO) stamp each sample only once they hold it. In the recorder's process the view ran ~25 ms of Python
+and Rerun calls per 0.25 s flush with the GIL held, and Rerun's file-writer thread takes the GIL too; whenever such a
+holder lost its core to another thread, the woken device loops waited for the GIL until it got a core back (the
+kernel's scheduler trace shows it; stalls of 11-34 ms on an idle 2-core machine, BENCHMARKS.md "Recorder with the
+live view on"). In its own process, at background priority, the view has its own GIL; the recorder's process only
+serializes and writes to a pipe, and a view that cannot keep up fills the pipe and its queue and drops its own copies.
 """
 
 from __future__ import annotations
 
 import importlib
+import multiprocessing
 import os
 import queue
 import threading
@@ -26,16 +36,23 @@ import numpy as np
 
 from adaptac_collect.contract import schema
 
-_VIEW_THREAD_MODULES = ("rerun", "viewer.blueprint", "viewer.camera_stream", "viewer.entities", "viewer.episode_log",
-                        "viewer.hand", "viewer.prepare", "viewer.scene_log", "viewer.topic_logs")
+# Imported by the view's process before it reports ready, so its first episode starts without them.
+_VIEW_MODULES = ("rerun", "viewer.blueprint", "viewer.camera_stream", "viewer.entities", "viewer.episode_log",
+                 "viewer.hand", "viewer.prepare", "viewer.scene_log", "viewer.topic_logs")
 LIVE_MODES = ("native", "web")  # --view; "save:DIR" writes one .rrd per episode (tests, benchmarks)
-_BEGIN, _END, _CLOSE = "begin", "end", "close"
+_BEGIN, _END, _CLOSE, _MESSAGE = "begin", "end", "close", "message"
+# What the view's process sends back: a line to show the operator, an error, its figures when it ends.
+_READY, _ANNOUNCE, _ERROR, _DONE = "ready", "announce", "error", "done"
 # What the live view draws (besides camera colour), and which of those come too fast for a person to need them all.
 SHOWN_TOPICS = frozenset((schema.TOPIC_HAND_STATE, schema.TOPIC_HAND_COMMAND, schema.TOPIC_ARM_STATE,
                           schema.TOPIC_ARM_COMMAND, schema.TOPIC_TACTILE, schema.TOPIC_ACTION,
                           schema.TOPIC_OPERATOR_HAND, schema.TOPIC_RECORDER_STATS, schema.TOPIC_POLICY_ATTENTION,
                           schema.TOPIC_RETARGET_DIAGNOSTICS))
 FAST_TOPICS = frozenset((schema.TOPIC_HAND_STATE, schema.TOPIC_ARM_STATE, schema.TOPIC_TACTILE))
+
+
+class LiveViewError(RuntimeError):
+    """The live view stopped (its process failed or could not start); the recording goes on without it."""
 
 
 def label_in_index(dataset_root: Path, episode_path: Path, label: str) -> None:
@@ -48,13 +65,19 @@ def label_in_index(dataset_root: Path, episode_path: Path, label: str) -> None:
 
 @dataclass(frozen=True)
 class LiveViewConfig:
-    queue_messages: int = 4000  # messages waiting for the view thread; beyond, the view drops (and counts) its copy
+    queue_messages: int = 4000  # messages waiting for the feeder thread; beyond, the view drops (and counts) its copy
     # The view sends what queued up this often, as Rerun columns: every send has a fixed cost (measured: the view
-    # thread took 0.13-0.17 cores at 0.1 s, 0.09 at 0.5 s with the recorder benchmark's streams).
+    # took 0.13-0.17 cores at 0.1 s, 0.09 at 0.5 s with the recorder benchmark's streams).
     flush_interval_s: float = 0.25
     camera_rate_hz: float = 10.0  # colour images shown per camera per second (a person watching needs no more)
     stream_rate_hz: float = 30.0  # at most this many samples per second of the 100 Hz streams (tactile, hand, arm)
-    niceness: int = 10  # the view thread yields to the recorder's device loops
+    niceness: int = 10  # the feeder thread, in the recorder's process, yields to the device loops
+    # The view's process, and every thread Rerun starts in it, runs at the lowest priority: a seventh of the weight
+    # of the recorder's niced encoders and writer, so it rarely takes a core from them while they hold the GIL (a
+    # starved view fills its pipe and queue and drops its own copies), yet is never starved outright (it still
+    # drains what queued up when the session closes).
+    process_niceness: int = 19
+    start_timeout_s: float = 60.0  # the view's process imports rerun and sets up its sink before recording starts
     close_timeout_s: float = 10.0
 
 
@@ -123,44 +146,73 @@ class _Sink:
             self.announce(f"live view: http://localhost:{cfg.web_port}/?url={urllib.parse.quote(self.url, safe='')}")
 
 
-def _warm_up_rerun() -> None:
-    """Build and log, once, every kind of Rerun data the view thread sends, into a recording that goes nowhere.
+class _ViewProcess:
+    """The view's side, in its own process: items from the pipe, episodes sent to Rerun every flush interval."""
 
-    The first conversion of each kind runs lazy imports and one-time set-up inside rerun and pyarrow (pyarrow's
-    first numpy conversion imports pandas: 0.3-0.9 s on 2 cores, all of it holding the GIL). Done here, on the
-    caller's thread before recording starts, none of it lands in the view thread's first flush, which otherwise
-    stalled the recorder's device loops by 40-90 ms (BENCHMARKS.md, "Recorder with the live view on")."""
-    import rerun as rr
+    def __init__(self, mode: str, config: LiveViewConfig, view_config, send):
+        self.config, self.view_config, self.send = config, view_config, send
+        self._sink = _Sink(mode, view_config, lambda line: send((_ANNOUNCE, line)))
+        self.shown = 0  # messages sent to Rerun
+        self.error: BaseException | None = None
 
-    rec = rr.RecordingStream(application_id="adaptac-warm-up")
-    sink = rec.memory_recording()  # keeps the data in this process: nothing is spawned, served or written
-    ns = np.array([0, 1_000_000], dtype=np.int64)
-    times = [rr.TimeColumn("t", timestamp=ns.astype("datetime64[ns]")),
-             rr.TimeColumn("d", duration=ns.astype("timedelta64[ns]"))]
-    xyz, quat = np.zeros((2, 3), np.float32), np.tile(np.array([0, 0, 0, 1], np.float32), (2, 1))
-    for archetype in (rr.ViewCoordinates.RIGHT_HAND_Z_UP, rr.TransformAxes3D(0.1),
-                      rr.Transform3D(translation=xyz[0], quaternion=quat[0]),
-                      rr.Pinhole(image_from_camera=np.eye(3), resolution=[2, 2], camera_xyz=rr.ViewCoordinates.RDF),
-                      rr.Boxes3D(half_sizes=xyz + 1, centers=xyz, quaternions=quat, colors=[(1, 2, 3)] * 2),
-                      rr.Cylinders3D(lengths=[1.0], radii=[1.0], centers=xyz[:1], quaternions=quat[:1]),
-                      rr.Ellipsoids3D(half_sizes=xyz[:1] + 1, centers=xyz[:1], quaternions=quat[:1]),
-                      rr.Arrows3D.from_fields(colors=[(1, 2, 3)], radii=0.01), rr.Points3D.from_fields(radii=0.01),
-                      rr.Points2D.from_fields(radii=1.0, show_labels=False), rr.SeriesLines(names=["a"]),
-                      rr.EncodedImage.from_fields(media_type="image/jpeg"), rr.TextDocument("warm-up"),
-                      rr.LineStrips3D([xyz]),
-                      rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(id=0, label="a"),
-                                                                keypoint_connections=[(0, 1)])])):
-        rec.log("warm_up", archetype, static=True)
-    for columns in (rr.Transform3D.columns(translation=xyz, quaternion=quat),
-                    rr.Scalars.columns(scalars=np.zeros((2, 2))),
-                    rr.Image.columns(buffer=np.zeros((2, 12), np.uint8)),
-                    rr.Arrows3D.columns(vectors=xyz, origins=xyz).partition([1, 1]),
-                    rr.Points3D.columns(positions=xyz).partition([1, 1]),
-                    rr.Points2D.columns(positions=xyz[:, :2]).partition([1, 1]),
-                    rr.EncodedImage.columns(blob=[b"\xff", b"\xff"])):
-        rec.send_columns("warm_up", times, columns)
-    rec.flush()
-    sink.drain_as_bytes()  # taken and dropped here: a sink dropped with data in it warns
+    def run(self, receive, poll) -> None:
+        episode: _EpisodeView | None = None
+        next_flush = time.monotonic() + self.config.flush_interval_s
+        while True:
+            item = receive() if poll(max(0.0, next_flush - time.monotonic())) else None
+            try:
+                if item is not None and item[0] != _MESSAGE:  # an episode boundary
+                    kind, payload = item
+                    if episode is not None:
+                        episode.flush()
+                        episode.finish()
+                        episode = None
+                    if kind == _CLOSE:
+                        return
+                    if kind == _BEGIN:
+                        episode = _EpisodeView(self, *payload)
+                    continue
+                if item is not None and episode is not None:
+                    _, topic, type_index, data, log_time_ns = item
+                    message = schema.message_types_for_topic(topic)[type_index]()
+                    message.ParseFromString(data)
+                    episode.add(topic, message, log_time_ns)
+                if time.monotonic() >= next_flush:
+                    if episode is not None:
+                        episode.flush()
+                    next_flush = time.monotonic() + self.config.flush_interval_s
+            except Exception as exc:  # noqa: BLE001 - a broken view must never disturb the recording
+                if self.error is None:
+                    self.error = exc
+                    self.send((_ERROR, repr(exc)))
+                episode = None
+
+
+def _view_process_main(mode: str, config: LiveViewConfig, view_config, items, replies) -> None:
+    """The view's process: background priority first (Rerun's threads inherit it), then the viewer and the sink."""
+    try:
+        if hasattr(os, "sched_setscheduler"):  # a process started from a real-time thread would inherit its class
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.setpriority(os.PRIO_PROCESS, 0, config.process_niceness)  # 0 = this (still the only) thread
+    except OSError:
+        pass
+    try:
+        import viewer.startup
+
+        viewer.startup.pyarrow_without_pandas()  # the view's first flush need not import pandas
+        for module in _VIEW_MODULES:
+            importlib.import_module(module)
+        view = _ViewProcess(mode, config, view_config, replies.send)
+    except BaseException as exc:  # noqa: BLE001 - reported to the recording session, which goes on without a view
+        replies.send((_ERROR, repr(exc)))
+        return
+    ready_cpu_s = time.process_time()
+    replies.send((_READY, None))
+    try:
+        view.run(items.recv, items.poll)
+        replies.send((_DONE, (view.shown, time.process_time() - ready_cpu_s)))
+    except (EOFError, OSError):
+        pass  # the recording's process went away: nothing left to show, nobody to tell
 
 
 class LiveView:
@@ -169,26 +221,43 @@ class LiveView:
     def __init__(self, mode: str, config: LiveViewConfig = LiveViewConfig(), view_config=None, announce=print):
         from viewer.config import ViewConfig
 
-        # Import, here on the caller's thread before recording starts, every module the view thread will use:
-        # an import on the view thread mid-recording holds the GIL in long C calls (unmarshalling, module set-up)
-        # and delays the recorder's device loops' stamps (a 50-70 ms stall at the first flush, BENCHMARKS.md).
-        for module in _VIEW_THREAD_MODULES:
-            importlib.import_module(module)
-        _warm_up_rerun()
-
+        if not (mode in LIVE_MODES or mode.startswith("save:")):
+            raise ValueError(f"live view mode must be one of {LIVE_MODES} or save:DIR, got {mode!r}")
         self.config = config
         self.view_config = view_config or ViewConfig()
-        self._sink = _Sink(mode, self.view_config, announce)
         self.announce = announce
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_messages)
         self._camera_period_ns = int(1e9 / config.camera_rate_hz)
         self._stream_period_ns = int(1e9 / config.stream_rate_hz)
         self._next_ns: dict[str, int] = {}
-        self.dropped = 0  # messages the view could not take (its queue was full)
+        self.dropped = 0  # messages the view could not take (its queue was full, or its process had stopped)
         self.thinned = 0  # camera images left out by `camera_rate_hz`
-        self.shown = 0  # messages sent to Rerun
-        self.thread_cpu_s = 0.0  # the view thread's CPU time (Rerun's own encoder threads not included)
+        self.shown = 0  # messages sent to Rerun (known once the view is closed)
+        self.cpu_s = 0.0  # the view process's CPU time after its start-up, Rerun's threads included (known once closed)
         self.error: BaseException | None = None
+        # "spawn": a fresh interpreter; forking a process whose threads hold locks can deadlock the child.
+        context = multiprocessing.get_context("spawn")
+        child_items, self._items = context.Pipe(duplex=False)  # (receiving end, sending end)
+        self._replies, child_replies = context.Pipe(duplex=False)
+        self.process = context.Process(target=_view_process_main, name="live-view", daemon=True,
+                                       args=(mode, config, self.view_config, child_items, child_replies))
+        self.process.start()
+        child_items.close()  # the child's ends: closed here, so either side sees the other one go
+        child_replies.close()
+        if not self._replies.poll(config.start_timeout_s):
+            self.process.kill()
+            raise LiveViewError(f"the live view's process did not start within {config.start_timeout_s} s")
+        try:
+            kind, payload = self._replies.recv()
+        except EOFError:
+            self.process.join(config.close_timeout_s)
+            kind, payload = _ERROR, f"its process ended while starting (exit code {self.process.exitcode})"
+        if kind != _READY:
+            self.process.join(config.close_timeout_s)
+            raise LiveViewError(f"the live view could not start: {payload}")
+        self._done = threading.Event()
+        self._reader = threading.Thread(target=self._read_replies, name="live-view-replies", daemon=True)
+        self._reader.start()
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
 
@@ -235,65 +304,70 @@ class LiveView:
     def close(self) -> None:
         self._control((_CLOSE, None))
         self._thread.join(timeout=self.config.close_timeout_s)
+        self._done.wait(self.config.close_timeout_s)
+        self.process.join(timeout=self.config.close_timeout_s)
+        if self.process.is_alive():
+            self.process.kill()
         if self.dropped or self.thinned:
             self.announce(f"live view: showed {self.shown} messages; dropped {self.dropped} it could not keep up "
                           f"with, thinned {self.thinned} (the recording has them all)")
 
     def _control(self, item) -> None:
-        """Episode boundaries must arrive: they wait for room (the view thread empties the queue)."""
+        """Episode boundaries must arrive: they wait for room (the feeder thread empties the queue)."""
         try:
             self._queue.put(item, timeout=self.config.close_timeout_s)
         except queue.Full:
             self.dropped += 1
 
-    # ---- the view thread ------------------------------------------------------------------------------------------
+    # ---- the feeder thread and the replies, in the recorder's process --------------------------------------------
     def _run(self) -> None:
+        """Queue -> pipe. Serializing a message is all the GIL time the view costs the recorder's process; the
+        pipe's write releases the GIL, and blocks while the view's process is behind (then the queue fills)."""
         try:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.config.niceness)
         except (AttributeError, OSError, PermissionError):
             pass
-        try:
-            self._loop()
-        finally:
-            self.thread_cpu_s = time.thread_time()
-
-    def _loop(self) -> None:
-        episode: _EpisodeView | None = None
-        next_flush = time.monotonic() + self.config.flush_interval_s
         while True:
+            item = self._queue.get()
+            if len(item) == 3:
+                topic, message, log_time_ns = item
+                type_index = schema.message_types_for_topic(topic).index(type(message))
+                item = (_MESSAGE, topic, type_index, message.SerializeToString(), log_time_ns)
             try:
-                item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
-            except queue.Empty:
-                item = None
-            try:
-                if item is not None and len(item) == 2:  # an episode boundary (messages are 3-tuples)
-                    kind, payload = item
-                    if episode is not None:
-                        episode.flush()
-                        episode.finish()
-                        episode = None
-                    if kind == _CLOSE:
-                        return
-                    if kind == _BEGIN:
-                        episode = _EpisodeView(self, *payload)
-                    continue
-                if item is not None and episode is not None:
-                    episode.add(*item)
-                if time.monotonic() >= next_flush:
-                    if episode is not None:
-                        episode.flush()
-                    next_flush = time.monotonic() + self.config.flush_interval_s
-            except Exception as exc:  # noqa: BLE001 - a broken view must never disturb the recording
+                self._items.send(item)
+            except OSError:  # the view's process has gone: what is left is dropped
+                if item[0] == _MESSAGE:
+                    self.dropped += 1
                 if self.error is None:
-                    self.error = exc
-                    self.announce(f"live view stopped: {exc!r} (the recording goes on)")
-                episode = None
+                    self.error = LiveViewError("the live view's process stopped")
+            if item[0] == _CLOSE:
+                self._items.close()
+                return
+
+    def _read_replies(self) -> None:
+        try:
+            while True:
+                kind, payload = self._replies.recv()
+                if kind == _ANNOUNCE:
+                    self.announce(payload)
+                elif kind == _ERROR:
+                    if self.error is None:
+                        self.error = LiveViewError(payload)
+                        self.announce(f"live view stopped: {payload} (the recording goes on)")
+                elif kind == _DONE:
+                    self.shown, self.cpu_s = payload
+                    return
+        except (EOFError, OSError):
+            if self.error is None:
+                self.error = LiveViewError("the live view's process ended without closing")
+        finally:
+            self._done.set()
 
 
 class _EpisodeView:
     """One episode's Rerun recording: the plan grows with the topics seen, batches go out as columns."""
 
-    def __init__(self, view: LiveView, path: Path, info, calibration: dict, hand_model_urdf: str | None,
+    def __init__(self, view: _ViewProcess, path: Path, info, calibration: dict, hand_model_urdf: str | None,
                  joint_names: tuple[str, ...]):
         import rerun as rr
 
