@@ -277,7 +277,7 @@ class LiveView:
         self._next_ns.clear()
         self._control((_BEGIN, (Path(episode_path), info, dict(calibration), hand_model_urdf, tuple(joint_names))))
 
-    def offer(self, topic: str, message, log_time_ns: int) -> None:
+    def offer(self, topic: str, message, data: bytes, log_time_ns: int) -> None:
         if topic.startswith("/camera/"):
             if not topic.endswith("/color"):
                 if topic.endswith("/depth"):
@@ -294,7 +294,7 @@ class LiveView:
                 return
             self._next_ns[topic] = log_time_ns + period
         try:
-            self._queue.put_nowait((topic, message, log_time_ns))
+            self._queue.put_nowait((topic, message, data, log_time_ns))
         except queue.Full:
             self.dropped += 1
 
@@ -321,18 +321,19 @@ class LiveView:
 
     # ---- the feeder thread and the replies, in the recorder's process --------------------------------------------
     def _run(self) -> None:
-        """Queue -> pipe. Serializing a message is all the GIL time the view costs the recorder's process; the
-        pipe's write releases the GIL, and blocks while the view's process is behind (then the queue fills)."""
+        """Queue -> pipe. The messages go as the recorder serialized them for the episode (nothing is serialized
+        twice); the pipe's write releases the GIL, and blocks while the view's process is behind (then the queue
+        fills)."""
         try:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.config.niceness)
         except (AttributeError, OSError, PermissionError):
             pass
         while True:
             item = self._queue.get()
-            if len(item) == 3:
-                topic, message, log_time_ns = item
+            if len(item) == 4:
+                topic, message, data, log_time_ns = item
                 type_index = schema.message_types_for_topic(topic).index(type(message))
-                item = (_MESSAGE, topic, type_index, message.SerializeToString(), log_time_ns)
+                item = (_MESSAGE, topic, type_index, data, log_time_ns)
             try:
                 self._items.send(item)
             except OSError:  # the view's process has gone: what is left is dropped

@@ -18,12 +18,13 @@ from typing import Protocol
 
 class MessageTap(Protocol):
     """Sees every message the recorder writes. `offer` must never block and never raise: a tap that cannot keep up
-    drops its own copy (the recording is never slowed down)."""
+    drops its own copy (the recording is never slowed down). `data` is the message as written (serialized once, by
+    the recorder), for a tap that passes it on."""
 
     def begin_episode(self, episode_path: Path, info, calibration: dict, hand_model_urdf: str | None,
                       joint_names: tuple[str, ...]) -> None: ...
 
-    def offer(self, topic: str, message, log_time_ns: int) -> None: ...
+    def offer(self, topic: str, message, data: bytes, log_time_ns: int) -> None: ...
 
     def end_episode(self) -> None: ...
 

@@ -484,9 +484,10 @@ class Recorder:
                 if item is _STOP:
                     break
                 topic, message, log_ns, publish_ns, counters = item
-                self._writer.write(topic, message, log_ns, publish_ns)
+                data = message.SerializeToString()  # once: for the episode and for the taps
+                self._writer.write_serialized(topic, message, data, log_ns, publish_ns)
                 for tap in self._taps:
-                    tap.offer(topic, message, log_ns)
+                    tap.offer(topic, message, data, log_ns)
                 counters.written += 1
                 counters.window_count += 1
                 counters.max_queue_depth = max(counters.max_queue_depth, self._writer_queue.qsize())
@@ -499,9 +500,10 @@ class Recorder:
     def _write_stats(self, now: int) -> None:
         message = self._stats_message(now)
         self._last_stats_message = message
-        self._writer.write(schema.TOPIC_RECORDER_STATS, message, now, now)
+        data = message.SerializeToString()
+        self._writer.write_serialized(schema.TOPIC_RECORDER_STATS, message, data, now, now)
         for tap in self._taps:
-            tap.offer(schema.TOPIC_RECORDER_STATS, message, now)
+            tap.offer(schema.TOPIC_RECORDER_STATS, message, data, now)
 
     # ---- lifecycle ---------------------------------------------------------------------------------------------
     def start(self) -> None:
