@@ -17,6 +17,10 @@ Goals (issue 2): 0 drops, <= 1 core of CPU for the recorder process (process CPU
 worst stamp skew <= 5 ms (as `adaptac_collect.contract.summary.summarize` computes it from the episode); MB per
 minute reported. Anchor for the skew: the machine's own wake-up lateness, probed before the run by one thread at the
 device loops' priority that only sleeps (``machine_wakeup_floor``); the recorder cannot be steadier than that.
+During the run, `machine_stalls.MachineStallMonitor` (one real-time probe process per CPU, pinned, above the device
+loops' priority) marks every moment the machine itself took a CPU away; each sample's skew is then split into the
+time inside those stalls and the rest, the part the recorder added ("worst skew outside machine stalls"). On a VM
+whose host takes a vCPU for 5-50 ms now and then, only that second figure says anything about the recorder.
 Also the simulated rig's real-time factor (physics + 30 Hz camera) and its physics-only rate.
 """
 
@@ -38,6 +42,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.append(str(Path(__file__).resolve().parent))  # machine_stalls, beside this file (last: retarget.py here)
+
+import machine_stalls  # noqa: E402
 
 from adaptac_collect import clock  # noqa: E402
 from adaptac_collect.contract import codec, schema  # noqa: E402
@@ -325,7 +332,7 @@ def build_replay_rig(config: ReplayConfig) -> tuple[Rig, dict[str, int], dict[st
 
 # ---- the benchmark -------------------------------------------------------------------------------------------------
 def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: RecorderConfig = RecorderConfig(),
-                   taps: list | None = None) -> dict:
+                   taps: list | None = None, stall_monitor: machine_stalls.MachineStallMonitor | None = None) -> dict:
     render0 = time.monotonic()
     rig, expected, rates = build_replay_rig(config)
     render_s = time.monotonic() - render0
@@ -335,9 +342,18 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
                         taps=taps)
     # The streams end themselves after their samples; the deadline is only a guard.
     guard_s = config.duration_s + max(30.0, config.duration_s)
+    if stall_monitor is not None:
+        try:
+            stall_monitor.start()
+        except RuntimeError as exc:  # the figures without the split are still worth having
+            print(f"machine stall monitor not running: {exc}", flush=True)
+            stall_monitor = None
     cpu0, wall0 = time.process_time(), time.monotonic()
-    path = recorder.run(guard_s, progress_interval_s=0.02)
-    cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+    try:
+        path = recorder.run(guard_s, progress_interval_s=0.02)
+    finally:
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        stalls = stall_monitor.stop() if stall_monitor is not None else None
     source_cpu_s = sum(d.cpu_ns for d in rig.devices.all()) / 1e9
     size_bytes = path.stat().st_size
     with Episode(path) as episode:
@@ -345,8 +361,11 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
         stats = list(episode.messages(schema.TOPIC_RECORDER_STATS))[-1].message
         realtime = (episode.end_record or {}).get("realtime_device_loops", "unknown")
         skews: dict[str, list[int]] = {t: [] for t in expected}
+        stamps, stamp_topics = [], []  # (device stamp = due, host stamp) of every sensor sample, and its topic
         for sample in episode.messages(list(expected), decode=False):
             skews[sample.topic].append(abs(sample.log_time_ns - sample.publish_time_ns))
+            stamps.append((sample.publish_time_ns, sample.log_time_ns))
+            stamp_topics.append(sample.topic)
     received = {s.topic: s.received for s in stats.streams}
     dropped = {s.topic: s.dropped + s.device_dropped for s in stats.streams}
     streams = {}
@@ -361,7 +380,7 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
     cores = cpu / wall if wall > 0 else 0.0
     worst_skew = summary.inter_stream_skew_ms
     drops = summary.total_dropped
-    return {
+    results = {
         "duration_s": config.duration_s, "width": config.width, "height": config.height,
         "ring_frames": config.ring_frames, "render_s": render_s,
         "wall_s": wall, "cpu_s": cpu, "cpu_cores": cores, "source_cpu_s": source_cpu_s,
@@ -376,6 +395,38 @@ def bench_recorder(config: ReplayConfig, out_dir: Path, recorder_config: Recorde
             "cpu_cores": {"value": cores, "goal": f"<= {GOAL_CORES}", "pass": cores <= GOAL_CORES},
             "worst_skew_ms": {"value": worst_skew, "goal": f"<= {GOAL_SKEW_MS}", "pass": worst_skew <= GOAL_SKEW_MS},
         },
+    }
+    if stalls is not None:
+        results["machine_stalls"] = stall_attribution(np.asarray(stamps, np.int64).reshape(-1, 2), stamp_topics,
+                                                      stalls)
+    return results
+
+
+def stall_attribution(stamps: np.ndarray, topics: list[str], stalls: machine_stalls.StallReport,
+                      listed: int = 5) -> dict:
+    """Each sample's skew less the time some CPU was stalled within it: what the recorder itself added. The `listed`
+    samples with the most of it are named (time into the recording, topic), to find what delayed them."""
+    merged = np.asarray([[clock.monotonic_to_clock_ns(int(a)), clock.monotonic_to_clock_ns(int(b))]
+                         for a, b in stalls.merged_ns], np.int64).reshape(-1, 2)
+    raw_ms = np.abs(stamps[:, 1] - stamps[:, 0]) / 1e6 if len(stamps) else np.zeros(0)
+    own_ms = machine_stalls.lateness_outside_stalls(stamps[:, 0], stamps[:, 1], merged) / 1e6 if len(stamps) \
+        else np.zeros(0)
+    worst_own = float(own_ms.max()) if len(own_ms) else 0.0
+    start_ns = int(stamps[:, 0].min()) if len(stamps) else 0
+    worst = [{"t_s": (int(stamps[i, 0]) - start_ns) / 1e9, "topic": topics[i], "skew_ms": float(raw_ms[i]),
+              "outside_stalls_ms": float(own_ms[i]), "due_ns": int(stamps[i, 0]), "stamped_ns": int(stamps[i, 1])}
+             for i in np.argsort(-own_ms)[:listed] if own_ms[i] > GOAL_SKEW_MS]
+    return {
+        "realtime": stalls.realtime, "stalls": stalls.count, "worst_stall_ms": stalls.worst_ms,
+        "stalled_ms": stalls.stalled_ms, "stalled_fraction": stalls.stalled_fraction, "steal_ms": stalls.steal_ms,
+        "samples_over_goal": int((raw_ms > GOAL_SKEW_MS).sum()),
+        "samples_over_goal_outside_stalls": int((own_ms > GOAL_SKEW_MS).sum()),
+        "worst_skew_outside_stalls_ms": worst_own,
+        "p99_skew_outside_stalls_ms": float(np.percentile(own_ms, 99)) if len(own_ms) else 0.0,
+        "goal": {"value": worst_own, "goal": f"<= {GOAL_SKEW_MS}", "pass": worst_own <= GOAL_SKEW_MS,
+                 "valid": stalls.realtime},
+        "description": stalls.describe(),
+        "worst_outside_stalls": worst,
     }
 
 
@@ -491,6 +542,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--live-view", action="store_true",
                         help="with the live view on (viewer.live.LiveView, as `record --view`), its stream saved to a "
                              "temporary .rrd by the view's own process: no viewer window")
+    parser.add_argument("--no-stall-monitor", action="store_true",
+                        help="do not run the machine stall monitor beside the recording (benchmarks/machine_stalls.py: "
+                             "one real-time probe process per CPU; it splits each sample's skew into the time the "
+                             "machine took a CPU away and what the recorder added)")
     args = parser.parse_args(argv)
     if not (args.duration > 0 and math.isfinite(args.duration)):
         parser.error("--duration must be a positive number of seconds")
@@ -510,7 +565,10 @@ def main(argv: list[str] | None = None) -> dict:
             from viewer.live import LiveView
 
             view = LiveView(f"save:{Path(tmp) / 'view'}", announce=lambda _line: None)
-        results = bench_recorder(config, Path(tmp), recorder_config, taps=[view] if view else None)
+        monitor = None if args.no_stall_monitor else machine_stalls.MachineStallMonitor(
+            recorder_config.device_realtime_priority)
+        results = bench_recorder(config, Path(tmp), recorder_config, taps=[view] if view else None,
+                                 stall_monitor=monitor)
         if view is not None:
             view.close()
             view_cores = view.cpu_s / results["wall_s"] if results["wall_s"] > 0 else 0.0
@@ -533,6 +591,20 @@ def main(argv: list[str] | None = None) -> dict:
               f"before the run): worst {floor['max_ms']:.2f} ms, p99 {floor['p99_ms']:.2f} ms, "
               f"{floor['over_goal']} wake-ups later than {GOAL_SKEW_MS:g} ms; recorder's worst skew / machine's "
               f"worst lateness = {ratio:.2f}", flush=True)
+    if "machine_stalls" in results:
+        m = results["machine_stalls"]
+        verdict = "PASS" if m["goal"]["pass"] else "FAIL"
+        if not m["goal"]["valid"]:
+            verdict += " (not valid: the probes did not get SCHED_FIFO or their CPU)"
+        print(f"\nmachine stalls during the recording, {m['description']}")
+        print(f"{'worst skew outside machine stalls (ms)':40s} {m['worst_skew_outside_stalls_ms']:8.2f} "
+              f"{'<= ' + format(GOAL_SKEW_MS, 'g'):>8s} {verdict}")
+        print(f"{'  p99 outside machine stalls (ms)':40s} {m['p99_skew_outside_stalls_ms']:8.2f}")
+        print(f"{'samples over the goal: all / outside':40s} {m['samples_over_goal']:8d} / "
+              f"{m['samples_over_goal_outside_stalls']}", flush=True)
+        for w in m["worst_outside_stalls"]:
+            print(f"  over the goal outside stalls: {w['t_s']:8.3f} s into the run, {w['topic']}, skew "
+                  f"{w['skew_ms']:.2f} ms, {w['outside_stalls_ms']:.2f} ms of it outside stalls", flush=True)
     if not args.no_sim:
         s = bench_sim(min(args.duration, 10.0))
         results["sim"] = s

@@ -71,6 +71,22 @@ def test_smoke_run_reports_every_figure_and_exact_sample_counts(bench, tmp_path,
     floor = report["wakeup_floor"]  # the anchor probe ran for the duration before the run
     assert floor["seconds"] == 0.5 and floor["wakeups"] > 0 and floor["max_ms"] >= floor["p99_ms"] >= 0
     assert "this machine's own wake-up lateness" in table
+    # The stall monitor ran beside the recording: what of each sample's skew fell outside the machine's stalls can
+    # only be less than the skew itself, and the samples over the goal outside stalls are among those over it at all.
+    stalls = report["machine_stalls"]
+    assert 0 <= stalls["worst_skew_outside_stalls_ms"] <= report["worst_skew_ms"] + 1e-6
+    assert 0 <= stalls["samples_over_goal_outside_stalls"] <= stalls["samples_over_goal"]
+    assert stalls["stalled_ms"] >= 0 and 0 <= stalls["stalled_fraction"] <= 1
+    assert "worst skew outside machine stalls (ms)" in table
+    for listed in stalls["worst_outside_stalls"]:
+        assert listed["topic"] in SENSOR_TOPICS and listed["outside_stalls_ms"] > bench.GOAL_SKEW_MS
+
+
+def test_the_stall_monitor_can_be_left_out(bench, tmp_path, capsys):
+    result = bench.main(["--duration", "0.2", "--no-sim", "--width", "64", "--height", "48", "--ring", "2",
+                         "--floor-seconds", "0", "--no-stall-monitor"])
+    assert "machine_stalls" not in result and "wakeup_floor" not in result
+    assert "machine stalls" not in capsys.readouterr().out
 
 
 def test_the_wakeup_probe_sees_a_thread_that_holds_the_interpreter(bench):
