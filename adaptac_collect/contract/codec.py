@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from adaptac_collect.contract import schema
+from adaptac_collect.contract import schema, wire
 from adaptac_collect.contract.samples import ArmState, HandState, TactileFrame
 from retarget.camera import CameraIntrinsics
 from retarget.trackers.types import OperatorHandFrame
@@ -82,6 +82,14 @@ def encode_depth(depth: np.ndarray, time_ns: int, frame_id: str, encoding: str =
         )
     schema.stamp(message, time_ns)
     return message
+
+
+def encode_depth_for_writing(depth: np.ndarray, time_ns: int, frame_id: str, encoding: str = DEPTH_RAW):
+    """`encode_depth` for a writer that only serializes: raw depth comes in wire form (`wire.raw_depth_message`: one
+    copy, GIL released, nothing left to serialize), PNG as the message (its encoding already ran without the GIL)."""
+    if encoding == DEPTH_RAW:
+        return wire.raw_depth_message(np.ascontiguousarray(depth, dtype=np.uint16), time_ns, frame_id)
+    return encode_depth(depth, time_ns, frame_id, encoding)
 
 
 def is_encoded_depth(message) -> bool:

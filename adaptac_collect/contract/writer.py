@@ -112,13 +112,13 @@ class EpisodeWriter:
     def _channel_for(self, topic: str, message) -> int:
         channel = self._channels.get(topic)
         if channel is not None:
-            if type(message).DESCRIPTOR.full_name != self._channel_types[topic]:
+            if message.DESCRIPTOR.full_name != self._channel_types[topic]:
                 # a channel has one schema: a depth topic stays RawImage or PNG for the whole episode
                 raise TypeError(f"topic {topic} already carries {self._channel_types[topic]}, not "
-                                f"{type(message).DESCRIPTOR.full_name}")
+                                f"{message.DESCRIPTOR.full_name}")
             return channel
         allowed = [t.DESCRIPTOR.full_name for t in schema.message_types_for_topic(topic)]
-        full_name = type(message).DESCRIPTOR.full_name
+        full_name = message.DESCRIPTOR.full_name  # a protobuf message or a wire.WireMessage
         if full_name not in allowed:
             raise TypeError(f"topic {topic} carries {' or '.join(allowed)}, not {full_name}")
         schema_id = self._schema_ids.get(full_name)
@@ -126,7 +126,7 @@ class EpisodeWriter:
             schema_id = self._writer.register_schema(
                 name=full_name,
                 encoding=SchemaEncoding.Protobuf,
-                data=build_file_descriptor_set(type(message)).SerializeToString(),
+                data=build_file_descriptor_set(schema.MESSAGE_TYPES[full_name]).SerializeToString(),
             )
             self._schema_ids[full_name] = schema_id
         channel = self._writer.register_channel(

@@ -288,7 +288,7 @@ class Recorder:
                 if frame is _STOP:
                     return
                 depth_job = None if frame.depth is None else depth_encoder.submit(
-                    codec.encode_depth, frame.depth, frame.host_time_ns, frame_id, self.config.depth_encoding)
+                    codec.encode_depth_for_writing, frame.depth, frame.host_time_ns, frame_id, self.config.depth_encoding)
                 color = codec.encode_color(frame.color, frame.host_time_ns, frame_id, self.config.jpeg_quality)
                 self._enqueue(color_topic, color, frame.host_time_ns, frame.device_time_ns, color_counters)
                 if depth_job is not None:
