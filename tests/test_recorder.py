@@ -384,3 +384,31 @@ def test_the_collector_leaves_the_session_objects_alone_while_recording(tmp_path
     Recorder(tmp_path / "gc_off.mcap", new_episode_info("unit", "t", rig), devices, Probe(), off).run(0.3)
     assert frozen_while_recording and max(frozen_while_recording) == 0
     del session_objects
+
+
+def test_freed_heap_is_trimmed_off_the_gil_while_recording_and_the_trimmer_ends_with_it(tmp_path):
+    """protobuf trims the heap itself with the GIL held every 10,000 freed arena blocks; the recorder's own trimmer
+    (session/malloc_trim.py) runs beside every recording so that that trim finds nothing to do, and stops with it."""
+    import threading
+
+    from adaptac_collect.session.controllers import Command, Controller
+    from adaptac_collect.session.malloc_trim import MallocTrimmer
+
+    if not MallocTrimmer(1.0).available:
+        pytest.skip("no glibc malloc_trim here: the recorder trims nothing, by design")
+    seen = []
+
+    class Probe(Controller):
+        def step(self, now_ns):
+            seen.append(any(t.name == "malloc-trim" for t in threading.enumerate()))
+            return Command(np.array([0.5, 0, 0.3, 1, 0, 0, 0.0]), np.full(16, 0.1), "test")
+
+    rig = build_synthetic_rig(SMALL)
+    devices = RigDevices(hand=rig.devices.hand, arm=rig.devices.arm)
+    Recorder(tmp_path / "trim.mcap", new_episode_info("unit", "t", rig), devices, Probe()).run(0.3)
+    assert seen and all(seen)
+    assert not any(t.name == "malloc-trim" for t in threading.enumerate())
+    seen.clear()
+    off = RecorderConfig(malloc_trim_interval_s=0.0)
+    Recorder(tmp_path / "trim_off.mcap", new_episode_info("unit", "t", rig), devices, Probe(), off).run(0.3)
+    assert seen and not any(seen)

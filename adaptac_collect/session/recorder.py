@@ -31,6 +31,7 @@ from adaptac_collect import clock
 from adaptac_collect.contract import codec
 from adaptac_collect.contract import schema
 from adaptac_collect.session.controllers import Command, Controller
+from adaptac_collect.session.malloc_trim import MallocTrimmer
 from adaptac_collect.devices.base import Camera, DeviceDisconnected, DeviceTimeout
 from adaptac_collect.contract.writer import EpisodeWriter, WriterConfig
 from adaptac_collect.devices.rig import RigDevices
@@ -121,6 +122,10 @@ class RecorderConfig:
     # recording starts are collected once and then frozen out of the collector's reach (gc.freeze) until it stops;
     # collections during the recording walk only what the recording itself allocates.
     freeze_gc_while_recording: bool = True
+    # protobuf (upb) calls malloc_trim(0) with the GIL held after every 10,000 freed arena blocks (~every 10 s here):
+    # 7-8 ms of every device loop waiting. Trimming this often from a thread of our own, with the GIL released, leaves
+    # it nothing to do (session/malloc_trim.py). 0 = off.
+    malloc_trim_interval_s: float = 0.25
     writer: WriterConfig = field(default_factory=WriterConfig)
 
     def __post_init__(self):
@@ -200,6 +205,7 @@ class Recorder:
         self.end_record_extra: dict[str, str] = {}  # added to the end record (the session's pacing, the policy's plans)
         self.realtime_loops = {"granted": 0, "denied": 0}  # device loops that got / didn't get SCHED_FIFO
         self._froze_gc = False  # this recording froze the collector's view of the objects at start
+        self._trimmer = MallocTrimmer(self.config.malloc_trim_interval_s, self.config.background_niceness)
 
     # ---- bookkeeping -------------------------------------------------------------------------------------------
     def _note_priority(self, granted: bool) -> None:
@@ -513,6 +519,7 @@ class Recorder:
             self._froze_gc = True
         if self.config.gil_switch_interval_s > 0:
             sys.setswitchinterval(self.config.gil_switch_interval_s)  # process-wide; see RecorderConfig
+        self._trimmer.start()
         self._started_ns = self._now()
         self._cpu_start = time.process_time()
         d = self.devices
@@ -524,6 +531,7 @@ class Recorder:
             if self._froze_gc:
                 gc.unfreeze()
                 self._froze_gc = False
+            self._trimmer.stop()
             for device in d.all():
                 try:
                     device.close()
@@ -618,6 +626,7 @@ class Recorder:
         if self._froze_gc:
             gc.unfreeze()  # what the session set up may be collected again
             self._froze_gc = False
+        self._trimmer.stop()
         if self.error is not None:
             raise RecordingError(
                 f"recording stopped: {self.error}; what was recorded is kept in {self._writer.recording_path} "
