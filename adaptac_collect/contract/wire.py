@@ -66,8 +66,7 @@ def raw_depth_message(depth: np.ndarray, time_ns: int, frame_id: str) -> WireMes
                             step=width * 2)
     schema.stamp(fixed, time_ns)
     prefix = fixed.SerializeToString() + _RAW_DATA_TAG + _varint(depth.nbytes)
-    wire = np.empty(len(prefix) + depth.nbytes, np.uint8)
-    wire[: len(prefix)] = np.frombuffer(prefix, np.uint8)
-    wire[len(prefix):] = depth.reshape(-1).view(np.uint8)  # numpy releases the GIL for a copy this large
-    view = memoryview(wire)
-    return WireMessage(schema.RawImage, view.toreadonly())
+    encoded = np.empty(len(prefix) + depth.nbytes, np.uint8)
+    encoded[: len(prefix)] = np.frombuffer(prefix, np.uint8)
+    encoded[len(prefix):] = depth.reshape(-1).view(np.uint8)  # numpy releases the GIL for a copy this large
+    return WireMessage(schema.RawImage, memoryview(encoded).toreadonly())

@@ -12,17 +12,16 @@ almost nothing left to do. Nothing happens where there is no glibc `malloc_trim`
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
+import functools
 import os
 import threading
 
 
+@functools.cache
 def _malloc_trim():
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return None
+    """glibc's malloc_trim from the symbols already loaded in this process (no library search, no subprocess)."""
     try:
-        return getattr(ctypes.CDLL(name), "malloc_trim", None)
+        return getattr(ctypes.CDLL(None), "malloc_trim", None)
     except OSError:
         return None
 
