@@ -1,6 +1,6 @@
 """When did this machine, not the recorder, make a thread late? A stall monitor that runs beside a benchmark.
 
-    python benchmarks/machine_stalls.py --seconds 20        # alone: the machine's own stalls, a line each
+    python benchmarks/machine_stalls.py --seconds 20        # alone: the machine's own stalls, counted by length
 
 One probe process per CPU (processes, so no interpreter lock is shared with the process being measured or between
 the probes), each pinned to its CPU at a SCHED_FIFO priority above the recorder's device loops, sleeps 1 ms over and
