@@ -406,8 +406,7 @@ def stall_attribution(stamps: np.ndarray, topics: list[str], stalls: machine_sta
                       listed: int = 5) -> dict:
     """Each sample's skew less the time some CPU was stalled within it: what the recorder itself added. The `listed`
     samples with the most of it are named (time into the recording, topic), to find what delayed them."""
-    merged = np.asarray([[clock.monotonic_to_clock_ns(int(a)), clock.monotonic_to_clock_ns(int(b))]
-                         for a, b in stalls.merged_ns], np.int64).reshape(-1, 2)
+    merged = stalls.merged_ns + clock.monotonic_to_clock_ns(0)  # CLOCK_MONOTONIC -> the recorder's clock: an offset
     raw_ms = np.abs(stamps[:, 1] - stamps[:, 0]) / 1e6 if len(stamps) else np.zeros(0)
     own_ms = machine_stalls.lateness_outside_stalls(stamps[:, 0], stamps[:, 1], merged) / 1e6 if len(stamps) \
         else np.zeros(0)

@@ -332,8 +332,11 @@ class LiveView:
             item = self._queue.get()
             if len(item) == 4:
                 topic, message, data, log_time_ns = item
-                type_index = schema.message_types_for_topic(topic).index(type(message))
-                item = (_MESSAGE, topic, type_index, data, log_time_ns)
+                # By descriptor, not by class: the recorder may hand over a contract.wire.WireMessage (raw depth),
+                # whose data is a buffer, not bytes, and pickles only as bytes.
+                type_index = next(i for i, t in enumerate(schema.message_types_for_topic(topic))
+                                  if t.DESCRIPTOR is message.DESCRIPTOR)
+                item = (_MESSAGE, topic, type_index, data if isinstance(data, bytes) else bytes(data), log_time_ns)
             try:
                 self._items.send(item)
             except OSError:  # the view's process has gone: what is left is dropped
